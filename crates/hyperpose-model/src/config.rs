@@ -25,6 +25,21 @@ pub struct ModelConfig {
     pub head: HeadConfig,
     /// The query embedding.
     pub embedding: EmbeddingConfig,
+    /// Which implementation runs the layers on the CPU (the results agree to float
+    /// tolerance; `candle` is the reference the fused kernels are tested against).
+    pub kernels: Kernels,
+}
+
+/// The implementation of the network's layers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kernels {
+    /// HyperPose's fused CPU kernels (candle custom ops with hand-written backward passes)
+    /// where they apply — f32 on the CPU — and candle's ops elsewhere (e.g. CUDA).
+    #[default]
+    Fused,
+    /// candle's own ops everywhere (the reference path).
+    Candle,
 }
 
 impl Default for ModelConfig {
@@ -34,6 +49,7 @@ impl Default for ModelConfig {
             imagenet_normalize: true,
             head: HeadConfig::default(),
             embedding: EmbeddingConfig::default(),
+            kernels: Kernels::default(),
         }
     }
 }

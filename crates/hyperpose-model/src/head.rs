@@ -25,6 +25,7 @@
 use candle_core::{Result as CResult, Tensor};
 use serde::{Deserialize, Serialize};
 
+use crate::config::Kernels;
 use crate::error::Result;
 use crate::params::{Init, ParamStore};
 
@@ -111,7 +112,10 @@ impl GeneratedMlp {
 
 /// A head, built from a [`HeadConfig`].
 #[derive(Debug, Clone)]
-pub struct Head(HeadInner);
+pub struct Head {
+    inner: HeadInner,
+    kernels: Kernels,
+}
 
 #[derive(Debug, Clone)]
 enum HeadInner {
@@ -122,8 +126,14 @@ enum HeadInner {
 impl Head {
     /// Creates the head's parameters under `head.` for features of length `feat_dim` and
     /// embeddings of length `emb_dim`.
-    pub fn new(ps: &mut ParamStore, cfg: &HeadConfig, feat_dim: usize, emb_dim: usize) -> Result<Self> {
-        match *cfg {
+    pub fn new(
+        ps: &mut ParamStore,
+        cfg: &HeadConfig,
+        feat_dim: usize,
+        emb_dim: usize,
+        kernels: Kernels,
+    ) -> Result<Self> {
+        let inner = match *cfg {
             HeadConfig::Hyper { hidden } => {
                 let f = feat_dim as f64;
                 let std_w1 = (2.0 / (emb_dim as f64 * f)).sqrt() as f32;
@@ -133,7 +143,7 @@ impl Head {
                 let b1 = Linear::new(ps, "head.b1", hidden, feat_dim, Init::Const(0.0), Init::Const(0.0))?;
                 let w2 = Linear::new(ps, "head.w2", hidden, feat_dim, Init::Normal(std_w2), Init::Const(0.0))?;
                 let b2 = Linear::new(ps, "head.b2", 1, feat_dim, Init::Const(0.0), Init::Const(0.0))?;
-                Ok(Head(HeadInner::Hyper { w1, rest: [b1, w2, b2], emb_dim, hidden }))
+                HeadInner::Hyper { w1, rest: [b1, w2, b2], emb_dim, hidden }
             }
             HeadConfig::Ipdf { width, layers } => {
                 if layers == 0 {
@@ -146,14 +156,20 @@ impl Head {
                     hidden.push(Linear::glorot(ps, &format!("head.layers.{i}"), width, width)?);
                 }
                 let out = Linear::glorot(ps, "head.out", 1, width)?;
-                Ok(Head(HeadInner::Ipdf { feat, rot, layers: hidden, out }))
+                HeadInner::Ipdf { feat, rot, layers: hidden, out }
             }
-        }
+        };
+        Ok(Head { inner, kernels })
+    }
+
+    /// Which implementation runs the head.
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
     }
 
     /// The generated MLP of each image (hypernetwork head only).
     pub fn generate(&self, features: &Tensor) -> CResult<Option<GeneratedMlp>> {
-        match &self.0 {
+        match &self.inner {
             HeadInner::Hyper { w1, rest, emb_dim, hidden } => {
                 let b = features.dim(0)?;
                 let gw1 = w1.forward(features)?.reshape((b, *emb_dim, *hidden))?;
@@ -168,12 +184,12 @@ impl Head {
 
     /// Whether this is the hypernetwork head.
     pub fn is_hyper(&self) -> bool {
-        matches!(self.0, HeadInner::Hyper { .. })
+        matches!(self.inner, HeadInner::Hyper { .. })
     }
 
     /// Logits `[B, Q]` of features `[B, F]` and embedded queries `[B, Q, E]`.
     pub fn logits(&self, features: &Tensor, emb: &Tensor) -> CResult<Tensor> {
-        match &self.0 {
+        match &self.inner {
             HeadInner::Hyper { .. } => match self.generate(features)? {
                 Some(mlp) => mlp.logits(emb),
                 None => unreachable!("a hypernetwork head always generates an MLP"),

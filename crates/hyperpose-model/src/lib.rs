@@ -42,13 +42,14 @@ pub mod embedding;
 pub mod error;
 pub mod head;
 mod model;
+pub mod ops;
 pub mod params;
 pub mod pool;
 pub mod resnet;
 pub mod train;
 
 pub use adam::{Adam, AdamConfig};
-pub use config::{DataFormat, ModelConfig, QueryMode, TrainConfig};
+pub use config::{DataFormat, Kernels, ModelConfig, QueryMode, TrainConfig};
 pub use embedding::{EmbeddingConfig, PositionalFormConfig};
 pub use error::{ModelError, Result};
 pub use head::HeadConfig;

@@ -41,9 +41,9 @@ impl Model {
     pub fn new(cfg: &ModelConfig, device: &Device, seed: u64) -> Result<Self> {
         cfg.embedding.validate().map_err(|m| ModelError::Invalid(format!("embedding: {m}")))?;
         let mut params = ParamStore::new(device, seed);
-        let backbone = ResNet::new(&mut params, BACKBONE_PREFIX, cfg.backbone, cfg.imagenet_normalize)?;
+        let backbone = ResNet::new(&mut params, BACKBONE_PREFIX, cfg.backbone, cfg.imagenet_normalize, cfg.kernels)?;
         let embedding = Embedding::new(&mut params, &cfg.embedding)?;
-        let head = Head::new(&mut params, &cfg.head, cfg.backbone.feature_dim(), embedding.dim())?;
+        let head = Head::new(&mut params, &cfg.head, cfg.backbone.feature_dim(), embedding.dim(), cfg.kernels)?;
         Ok(Model { cfg: cfg.clone(), params, backbone, head, embedding })
     }
 

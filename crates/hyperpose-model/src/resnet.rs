@@ -15,6 +15,7 @@ use std::path::Path;
 use candle_core::{DType, Result as CResult, Tensor, Var, D};
 use serde::{Deserialize, Serialize};
 
+use crate::config::Kernels;
 use crate::error::{ModelError, Result};
 use crate::params::{Init, ParamStore};
 use crate::pool::max_pool2d;
@@ -193,11 +194,18 @@ pub struct ResNet {
     bn1: BatchNorm2d,
     blocks: Vec<Block>,
     imagenet_normalize: bool,
+    kernels: Kernels,
 }
 
 impl ResNet {
     /// Creates the parameters under `prefix` (e.g. `backbone.`) in `ps`.
-    pub fn new(ps: &mut ParamStore, prefix: &str, kind: BackboneKind, imagenet_normalize: bool) -> Result<Self> {
+    pub fn new(
+        ps: &mut ParamStore,
+        prefix: &str,
+        kind: BackboneKind,
+        imagenet_normalize: bool,
+        kernels: Kernels,
+    ) -> Result<Self> {
         let conv1 = Conv::new(ps, &format!("{prefix}conv1"), 3, 64, 7, 2, 3)?;
         let bn1 = BatchNorm2d::new(ps, &format!("{prefix}bn1"), 64)?;
         let expansion = if kind.bottleneck() { 4 } else { 1 };
@@ -244,12 +252,17 @@ impl ResNet {
                 inplanes = planes * expansion;
             }
         }
-        Ok(ResNet { kind, conv1, bn1, blocks, imagenet_normalize })
+        Ok(ResNet { kind, conv1, bn1, blocks, imagenet_normalize, kernels })
     }
 
     /// Which ResNet this is.
     pub fn kind(&self) -> BackboneKind {
         self.kind
+    }
+
+    /// Which implementation runs the layers.
+    pub fn kernels(&self) -> Kernels {
+        self.kernels
     }
 
     /// Pooled features `[B, F]` of images `[B, 3, H, W]`.

@@ -8,7 +8,13 @@ use hyperpose_model::{BackboneKind, HeadConfig, Model, ModelConfig, ModelError, 
 use so3_grid::HopfGrid;
 
 fn small(head: HeadConfig, embedding: EmbeddingConfig) -> ModelConfig {
-    ModelConfig { backbone: BackboneKind::Resnet18, imagenet_normalize: true, head, embedding }
+    ModelConfig {
+        backbone: BackboneKind::Resnet18,
+        imagenet_normalize: true,
+        head,
+        embedding,
+        ..ModelConfig::default()
+    }
 }
 
 fn images(b: usize, size: usize, seed: u64) -> Tensor {
