@@ -73,6 +73,7 @@ impl RotationRows {
     /// Parse the `.npy` header from `reader`; `at` names the array in error messages.
     pub fn open(reader: SendRead, at: &Path) -> Result<RotationRows, DataError> {
         let bad = |d: String| DataError::format(Location::file(at), d);
+        let reader = checked_header(reader).map_err(|e| bad(format!("not a .npy array: {e}")))?;
         let npy = npyz::NpyFile::new(reader).map_err(|e| bad(format!("not a .npy array: {e}")))?;
         let shape = npy.shape().to_vec();
         if shape.len() != 4 || shape[2] != 3 || shape[3] != 3 || shape[1] == 0 {
@@ -117,6 +118,13 @@ impl RotationRows {
                 };
                 *v = match x {
                     Some(Ok(x)) => x,
+                    // npyz reads each element with read_exact: short data is an EOF error.
+                    Some(Err(e)) if e.kind() == std::io::ErrorKind::UnexpectedEof => {
+                        return Err(DataError::Truncated {
+                            at: Location::record(&self.at, self.next),
+                            detail: "array data ends early".into(),
+                        })
+                    }
                     Some(Err(e)) => return Err(DataError::io(&self.at, e)),
                     None => {
                         return Err(DataError::Truncated {
@@ -131,6 +139,55 @@ impl RotationRows {
         self.next += 1;
         Ok(Some(out))
     }
+}
+
+/// Longest `.npy` header accepted (NumPy writes well under 1 KiB for any array we read).
+const MAX_HEADER_LEN: usize = 1 << 16;
+/// Deepest bracket nesting accepted in a header (NumPy's is 2: a dict holding a tuple).
+const MAX_HEADER_DEPTH: usize = 8;
+
+/// Reads the `.npy` preamble and header and checks them before npyz parses the header:
+/// npyz's Python-literal parser takes time exponential in the bracket nesting (a 400-byte
+/// header of `{{{{…` ran for minutes; found by `fuzz/`). Returns a stream that starts over
+/// at the first byte.
+fn checked_header(mut reader: SendRead) -> std::io::Result<SendRead> {
+    use std::io::{Error, ErrorKind};
+    let invalid = |m: String| Error::new(ErrorKind::InvalidData, m);
+    let mut pre = vec![0u8; 10];
+    reader.read_exact(&mut pre)?;
+    if &pre[..6] != b"\x93NUMPY" {
+        return Err(invalid("no .npy magic (\\x93NUMPY)".into()));
+    }
+    let len = match pre[6] {
+        1 => u16::from_le_bytes([pre[8], pre[9]]) as usize,
+        2 | 3 => {
+            let mut more = [0u8; 2];
+            reader.read_exact(&mut more)?;
+            pre.extend(more);
+            u32::from_le_bytes([pre[8], pre[9], pre[10], pre[11]]) as usize
+        }
+        v => return Err(invalid(format!("unknown .npy format version {v}"))),
+    };
+    if len > MAX_HEADER_LEN {
+        return Err(invalid(format!("header of {len} bytes (at most {MAX_HEADER_LEN})")));
+    }
+    let mut header = vec![0u8; len];
+    reader.read_exact(&mut header)?;
+    let mut depth = 0usize;
+    for &b in &header {
+        match b {
+            b'(' | b'[' | b'{' => {
+                depth += 1;
+                if depth > MAX_HEADER_DEPTH {
+                    return Err(invalid(format!("header nests brackets deeper than {MAX_HEADER_DEPTH}")));
+                }
+            }
+            b')' | b']' | b'}' => depth = depth.saturating_sub(1),
+            _ => {}
+        }
+    }
+    pre.extend(header);
+    Ok(Box::new(std::io::Cursor::new(pre).chain(reader)))
 }
 
 /// Write an `.npz` (uncompressed, as `np.savez` does) of float32 arrays `(name, shape, data)`,

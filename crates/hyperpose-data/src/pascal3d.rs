@@ -225,7 +225,9 @@ pub fn parse_mat(bytes: &[u8], path: &Path) -> Result<MatRecord, DataError> {
     let bytes = normalised.as_deref().unwrap_or(bytes);
     // matrw has panicking paths on malformed input; contain them so bad files are errors.
     quiet_matrw_panics();
+    IN_MATRW.with(|f| f.set(true));
     let parsed = std::panic::catch_unwind(|| matrw::load_matfile_from_u8(bytes));
+    IN_MATRW.with(|f| f.set(false));
     let file = match parsed {
         Ok(Ok(f)) => f,
         Ok(Err(e)) => return Err(DataError::format(at(), format!("not a readable MATLAB level-5 file: {e}"))),
@@ -367,6 +369,13 @@ fn normalise_char_data(bytes: &[u8]) -> Option<Vec<u8>> {
     Some(out)
 }
 
+thread_local! {
+    /// Set while this thread runs matrw inside `parse_mat`'s `catch_unwind`: every panic then
+    /// is matrw's, wherever it is raised (an arithmetic overflow reports a location in `core`;
+    /// found by `fuzz/`), and becomes an error.
+    static IN_MATRW: std::cell::Cell<bool> = const { std::cell::Cell::new(false) };
+}
+
 /// Keep the panic messages of matrw's internal assertions (caught in [`parse_mat`] and turned
 /// into errors) off stderr; every other panic still reaches the previous hook.
 fn quiet_matrw_panics() {
@@ -374,7 +383,7 @@ fn quiet_matrw_panics() {
     ONCE.call_once(|| {
         let previous = std::panic::take_hook();
         std::panic::set_hook(Box::new(move |info| {
-            let from_matrw = info.location().is_some_and(|l| l.file().contains("matrw"));
+            let from_matrw = IN_MATRW.with(|f| f.get()) || info.location().is_some_and(|l| l.file().contains("matrw"));
             if !from_matrw {
                 previous(info);
             }

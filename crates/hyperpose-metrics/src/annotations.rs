@@ -90,6 +90,10 @@ struct Circle {
     members: Vec<usize>,
     /// `(cos, sin)` of each angle.
     cos_sin: Vec<(f64, f64)>,
+    /// `buckets[j]` = number of angles below `j·2π/B` (`B = buckets.len() − 1`): a rank
+    /// query starts there and scans the few angles of one bucket, instead of a binary search
+    /// (whose dependent loads dominated the circle query).
+    buckets: Vec<u32>,
     /// max_k ‖A_k − base·Rz(angle_k)‖_F (`base` is an exact rotation).
     max_deviation: f64,
 }
@@ -217,14 +221,10 @@ impl AnnotationSet {
         // best − margin has a real trace below best − select and cannot win.
         let margin = tol.select + tol.trace_shift(c.max_deviation) + TRACE_SLACK;
         let n = c.angles.len();
-        let start = c.angles.partition_point(|&t| t < phi);
+        let start = c.rank(phi);
         // Forward half: offsets θ − φ in [0, π); the other n − forward lie in [−π, 0).
         let anti = phi + PI;
-        let forward = if anti < TAU {
-            c.angles.partition_point(|&t| t < anti) - start
-        } else {
-            n - start + c.angles.partition_point(|&t| t < anti - TAU)
-        };
+        let forward = if anti < TAU { c.rank(anti) - start } else { n - start + c.rank(anti - TAU) };
         let visit = |pos: usize, cands: &mut Candidates| -> bool {
             if model(pos) < cands.best_trace - margin {
                 return false;
@@ -380,6 +380,30 @@ impl Candidates {
     }
 }
 
+impl Circle {
+    /// Number of angles `< x` (`angles.partition_point(|&t| t < x)`), through the buckets.
+    #[inline]
+    fn rank(&self, x: f64) -> usize {
+        let b = self.buckets.len() - 1;
+        let j = ((x / TAU * b as f64).max(0.0) as usize).min(b);
+        // Bucket j's lower edge is ≤ x up to rounding: step back while the count overshoots.
+        let mut i = self.buckets[j] as usize;
+        while i > 0 && self.angles[i - 1] >= x {
+            i -= 1;
+        }
+        while i < self.angles.len() && self.angles[i] < x {
+            i += 1;
+        }
+        i
+    }
+}
+
+/// Rank buckets of sorted angles in `[0, 2π)`, about two per angle.
+fn rank_buckets(angles: &[f64]) -> Vec<u32> {
+    let b = (2 * angles.len()).max(1);
+    (0..=b).map(|j| angles.partition_point(|&t| t < j as f64 * TAU / b as f64) as u32).collect()
+}
+
 fn rz(theta: f64) -> Matrix3<f64> {
     *Rotation3::from_axis_angle(&Vector3::z_axis(), theta).matrix()
 }
@@ -413,6 +437,7 @@ fn detect_circles(rotations: &[Rotation3<f64>]) -> Option<(Vec<Circle>, Vec<usiz
                     base,
                     angles: vec![0.0],
                     cos_sin: Vec::new(),
+                    buckets: Vec::new(),
                     members: vec![k],
                     max_deviation: (a - base).norm(),
                 });
@@ -433,9 +458,11 @@ fn detect_circles(rotations: &[Rotation3<f64>]) -> Option<(Vec<Circle>, Vec<usiz
         .map(|c| {
             let mut pairs: Vec<(f64, usize)> = c.angles.into_iter().zip(c.members).collect();
             pairs.sort_by(|x, y| x.0.total_cmp(&y.0));
+            let angles: Vec<f64> = pairs.iter().map(|p| p.0).collect();
             Circle {
                 base: c.base,
-                angles: pairs.iter().map(|p| p.0).collect(),
+                buckets: rank_buckets(&angles),
+                angles,
                 cos_sin: pairs.iter().map(|p| (p.0.cos(), p.0.sin())).collect(),
                 members: pairs.iter().map(|p| p.1).collect(),
                 max_deviation: c.max_deviation,
@@ -490,4 +517,38 @@ pub fn rotations_from_row_major(rows: &[[f64; 9]]) -> Result<Vec<Rotation3<f64>>
     let flat: Vec<f64> = rows.iter().flatten().copied().collect();
     check_finite("row-major rotations", &flat)?;
     Ok(rows.iter().map(|m| Rotation3::from_matrix_unchecked(so3_grid::from_row_major(m))).collect())
+}
+
+#[cfg(test)]
+mod rank_tests {
+    use super::*;
+
+    #[test]
+    fn bucketed_rank_equals_binary_search() {
+        let mut state = 12345u64;
+        let mut next = || {
+            state = state.wrapping_mul(6364136223846793005).wrapping_add(1442695040888963407);
+            (state >> 11) as f64 / (1u64 << 53) as f64
+        };
+        for n in [1usize, 2, 7, 360] {
+            let mut angles: Vec<f64> = (0..n).map(|_| next() * TAU).collect();
+            // Duplicates and both ends of the range.
+            angles.extend([0.0, angles[0], TAU - 1e-15]);
+            angles.sort_by(f64::total_cmp);
+            let c = Circle {
+                base: Matrix3::identity(),
+                buckets: rank_buckets(&angles),
+                cos_sin: Vec::new(),
+                members: Vec::new(),
+                max_deviation: 0.0,
+                angles: angles.clone(),
+            };
+            let mut xs: Vec<f64> = (0..2000).map(|_| next() * TAU).collect();
+            xs.extend(angles.iter().copied());
+            xs.extend([0.0, TAU, TAU - 1e-15, 1e-300]);
+            for x in xs {
+                assert_eq!(c.rank(x), angles.partition_point(|&t| t < x), "n {n}, x {x}");
+            }
+        }
+    }
 }

@@ -28,6 +28,19 @@ pub trait DensityModel {
 
     /// Logits of `input` at each row-major rotation, in order.
     fn logits(&self, input: &Self::Input, rotations: &[[f32; 9]]) -> Result<Vec<f32>, Self::Error>;
+
+    /// Logits of `input` over the whole of `grid`, whose rotations (row-major, in index order)
+    /// are `rotations`. The default is [`DensityModel::logits`]; models with a faster path for
+    /// the grid's structure override it.
+    fn grid_logits(
+        &self,
+        input: &Self::Input,
+        grid: &HopfGrid,
+        rotations: &[[f32; 9]],
+    ) -> Result<Vec<f32>, Self::Error> {
+        let _ = grid;
+        self.logits(input, rotations)
+    }
 }
 
 /// Either the model failed or a metric could not be computed.
@@ -104,7 +117,7 @@ impl GridEvaluator {
 
     /// The density of `input` over the grid.
     pub fn density<M: DensityModel>(&self, model: &M, input: &M::Input) -> Result<GridDensity, EvalError<M::Error>> {
-        let logits = model.logits(input, &self.rows).map_err(EvalError::Model)?;
+        let logits = model.grid_logits(input, &self.grid, &self.rows).map_err(EvalError::Model)?;
         if logits.len() != self.rows.len() {
             return Err(MetricsError::LengthMismatch {
                 what: "model logits vs grid",
@@ -161,9 +174,20 @@ impl GridEvaluator {
         input: &M::Input,
         annotations: &AnnotationSet,
     ) -> Result<ImageMetrics, EvalError<M::Error>> {
+        Ok(self.evaluate_with_density(model, input, annotations)?.0)
+    }
+
+    /// [`GridEvaluator::evaluate`], also returning the grid density it computed (for plots,
+    /// without a second grid pass).
+    pub fn evaluate_with_density<M: DensityModel>(
+        &self,
+        model: &M,
+        input: &M::Input,
+        annotations: &AnnotationSet,
+    ) -> Result<(ImageMetrics, GridDensity), EvalError<M::Error>> {
         let density = self.density(model, input)?;
         let estimate = self.estimate(model, input, &density)?;
-        Ok(match self.options.likelihood {
+        let metrics = match self.options.likelihood {
             LikelihoodMode::Exact => {
                 let rows: Vec<[f32; 9]> = annotations.rotations().iter().map(to_row_major_f32).collect();
                 let logits: Vec<f64> =
@@ -173,6 +197,7 @@ impl GridEvaluator {
             LikelihoodMode::NearestGrid => {
                 evaluate_image(&self.grid, &density, annotations, AnnotationLikelihood::NearestGrid, &estimate)?
             }
-        })
+        };
+        Ok((metrics, density))
     }
 }

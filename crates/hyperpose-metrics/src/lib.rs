@@ -9,8 +9,10 @@
 //!   (volume of SO(3) = π²; uniform = −2.2894), probabilities, entropy, argmax.
 //! * Log likelihood ([`likelihood`]): mean over all annotations, either exact (the model's
 //!   logit at the annotation) or IPDF's nearest-grid lookup.
-//! * Spread ([`spread`]): `Σ pᵢ · min_k d(Rᵢ, A_k)`, exact, without an N × M brute force
-//!   ([`AnnotationSet`] exploits Rz circles and the triangle inequality).
+//! * Spread ([`spread()`]): `Σ pᵢ · min_k d(Rᵢ, A_k)` to within 1e-6° (cells of negligible
+//!   total mass are skipped, [`spread_with_tolerance`]), with the exact nearest annotation
+//!   and without an N × M brute force ([`AnnotationSet`] exploits Rz circles and the
+//!   triangle inequality).
 //! * Single estimates ([`estimate`]): gradient-ascent [`refine`]ment on any closure, errors
 //!   as the minimum over annotations, Acc@15 / Acc@30 / median.
 //! * Modes ([`modes`]): non-maximum suppression on the grid and a mode count.
@@ -66,4 +68,4 @@ pub use image::{evaluate_image, AnnotationLikelihood};
 pub use likelihood::{log_likelihood_exact, log_likelihood_nearest, mean_log_likelihood, LikelihoodMode};
 pub use modes::{estimate_mode_count, top_modes, Mode, ModeCountOptions};
 pub use report::{ClassMetrics, ImageMetrics, Report, ReportBuilder};
-pub use spread::{spread, spread_deg, RotationSource};
+pub use spread::{spread, spread_deg, spread_with_tolerance, RotationSource, SPREAD_TOLERANCE};

@@ -411,3 +411,60 @@ fn markdown_orders_symsol_columns_like_the_paper() {
     assert!(md.contains("| SYMSOL I | cone | cyl. | tet. | cube | ico. | avg. |"));
     assert!(md.contains("| SYMSOL II | sphX | cylO | tetX | avg. |"));
 }
+
+/// A grid that counts how many rotations are asked of it.
+struct Counting<'a>(&'a HopfGrid, std::sync::atomic::AtomicUsize);
+
+impl RotationSource for Counting<'_> {
+    fn count(&self) -> usize {
+        self.0.len()
+    }
+    fn rotation_at(&self, i: usize) -> Rotation3<f64> {
+        self.1.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        self.0.rotation(i)
+    }
+}
+
+#[test]
+fn pruned_spread_is_within_its_tolerance_of_the_brute_force_and_skips_cells() {
+    let grid = HopfGrid::new(3).unwrap();
+    let mut rng = ChaCha8Rng::seed_from_u64(5);
+    let r = uniform_rotation(&mut rng);
+    let ann = SymmetryGroup::Tetrahedral.equivalents(&r);
+    let modes = AnnotationSet::new(ann.clone()).unwrap();
+    let brute_set = AnnotationSet::brute_force(ann).unwrap();
+    let rots = grid.rotations();
+    for kappa in [30.0, 300.0, 3000.0] {
+        // A density peaked on the modes: most cells carry negligible mass.
+        let logits: Vec<f32> = rots.iter().map(|q| (-kappa * modes.min_distance(q).powi(2)) as f32).collect();
+        let density = GridDensity::from_logits(logits).unwrap();
+        let lse = density.log_sum_exp();
+        let brute: f64 =
+            rots.iter().zip(density.logits()).map(|(q, &l)| (l as f64 - lse).exp() * brute_set.min_distance(q)).sum();
+        let exact = spread_with_tolerance(&grid, &density, &brute_set, 0.0).unwrap();
+        assert!((exact - brute).abs() < 1e-12, "κ {kappa}: {exact} vs {brute}");
+        for tol in [SPREAD_TOLERANCE, 1e-4, 1e-2] {
+            let counting = Counting(&grid, Default::default());
+            let pruned = spread_with_tolerance(&counting, &density, &modes, tol).unwrap();
+            let visited = counting.1.into_inner();
+            assert!(
+                pruned <= brute + 1e-12 && pruned >= brute - tol - 1e-12,
+                "κ {kappa}, tol {tol}: {pruned} vs {brute}"
+            );
+            if kappa >= 300.0 {
+                assert!(visited < grid.len() / 2, "κ {kappa}, tol {tol}: visited {visited} of {}", grid.len());
+            }
+        }
+        assert_eq!(
+            spread(&grid, &density, &modes).unwrap(),
+            spread_with_tolerance(&grid, &density, &modes, SPREAD_TOLERANCE).unwrap()
+        );
+    }
+    // A flat density cannot be pruned: every cell is visited.
+    let flat = GridDensity::from_logits(vec![0.0; grid.len()]).unwrap();
+    let counting = Counting(&grid, Default::default());
+    spread(&counting, &flat, &modes).unwrap();
+    assert_eq!(counting.1.into_inner(), grid.len());
+    assert!(spread_with_tolerance(&grid, &flat, &modes, -1.0).is_err());
+    assert!(spread_with_tolerance(&grid, &flat, &modes, f64::NAN).is_err());
+}

@@ -1,6 +1,7 @@
 //! `cargo bench -p hyperpose-model`: the two figures of docs/performance.md as JSON lines
 //! (the same code as `hyperpose bench density` and `hyperpose bench train-step`).
-//! Set `HYPERPOSE_BENCH=density`, `density-parts` or `train-step` to run one of them
+//! Set `HYPERPOSE_BENCH=density`, `density-parts`, `density-kernels` (the per-pixel grid
+//! kernel against the sign-orbit kernel) or `train-step` to run one of them
 //! (`HYPERPOSE_QUERIES` sets the queries of `train-step`, default 4096).
 
 use candle_core::Device;
@@ -12,6 +13,16 @@ fn main() {
     if which == "density-parts" {
         let [r, e, all, g] = hyperpose_model::bench::density_parts(5).expect("density parts");
         println!("{{\"grid_rotations_s\": {r:.4}, \"embedding_s\": {e:.4}, \"embedding_and_mlp_s\": {all:.4}, \"mlp_gflops_one_thread\": {g:.1}}}");
+        return;
+    }
+    if which == "density-kernels" {
+        // The per-pixel kernel against the sign-orbit kernel, interleaved (same load).
+        let [old, new] = hyperpose_model::density::compare_grid_kernels(5, 7).expect("grid");
+        println!(
+            "{{\"bench\": \"density-kernels\", \"level\": 5, \"pixel_kernel_median_s\": {:.4}, \"orbit_kernel_median_s\": {:.4}, \"pixel_runs_s\": {old:?}, \"orbit_runs_s\": {new:?}}}",
+            median(&old),
+            median(&new)
+        );
         return;
     }
     if which.is_empty() || which == "density" {

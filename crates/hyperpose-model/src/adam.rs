@@ -6,6 +6,16 @@
 //! second moment in one pass (parallel over chunks) through candle's `InplaceOp1`, writing the
 //! parameter's storage in place. On other devices it falls back to generic tensor ops, with
 //! the same arithmetic (PyTorch's `Adam`, no weight decay).
+//!
+//! [`Adam::grad_norm`] gives the global gradient norm that training checks for NaN/∞ and
+//! clips with; [`Adam::step_scaled`] folds the clipping factor into the fused update.
+//!
+//! # Reduction order
+//!
+//! The update is elementwise, so rayon's chunking cannot change it. The gradient norm is a
+//! reduction: it sums fixed [`CHUNK`]-sized pieces (in f64) in parallel and then adds the
+//! partial sums in chunk order, so its value does not depend on the thread count or on how
+//! rayon splits the work.
 
 use std::cell::RefCell;
 use std::collections::HashMap;
@@ -56,6 +66,8 @@ struct FusedStep<'a> {
     eps: f32,
     bc1: f32,
     bc2_sqrt: f32,
+    /// Gradient scale (clipping); 1 multiplies exactly, so an unclipped step is unchanged.
+    gscale: f32,
 }
 
 const CHUNK: usize = 1 << 14;
@@ -82,10 +94,10 @@ impl InplaceOp1 for FusedStep<'_> {
             candle_core::bail!("fused adam: parameter, gradient and moment lengths differ");
         }
         let (b1, b2, eps, step) = (self.beta1, self.beta2, self.eps, self.lr / self.bc1);
-        let bc2s = self.bc2_sqrt;
+        let (bc2s, gscale) = (self.bc2_sqrt, self.gscale);
         let update = |(((p, g), m), v): AdamChunk<'_>| {
             for i in 0..p.len() {
-                let gi = g[i];
+                let gi = g[i] * gscale;
                 let mi = b1 * m[i] + (1.0 - b1) * gi;
                 let vi = b2 * v[i] + (1.0 - b2) * gi * gi;
                 m[i] = mi;
@@ -129,6 +141,46 @@ impl Adam {
     /// One Adam step with learning rate `lr`; parameters without a gradient are left alone
     /// (their moments too, as PyTorch does).
     pub fn step(&mut self, grads: &GradStore, lr: f64) -> Result<()> {
+        self.step_scaled(grads, lr, 1.0)
+    }
+
+    /// The global L2 norm of the gradients of this optimiser's parameters (those that have
+    /// one), accumulated in f64 in a fixed order (see the module documentation). NaN or ∞
+    /// when any gradient element is.
+    pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
+        let mut total = 0f64;
+        for (_, var) in &self.params {
+            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            total += match var.device() {
+                Device::Cpu => {
+                    let g = g.contiguous()?;
+                    let (guard, layout) = g.storage_and_layout();
+                    let gs: &[f32] = match &*guard {
+                        Storage::Cpu(cs) => {
+                            let all = cs.as_slice::<f32>()?;
+                            let (s, e) = layout
+                                .contiguous_offsets()
+                                .ok_or_else(|| ModelError::Invalid("gradient not contiguous".into()))?;
+                            &all[s..e]
+                        }
+                        _ => return Err(ModelError::Invalid("CPU parameter with a non-CPU gradient".into())),
+                    };
+                    let partial = |c: &[f32]| c.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>();
+                    if gs.len() >= 2 * CHUNK {
+                        let parts: Vec<f64> = gs.par_chunks(CHUNK).map(partial).collect();
+                        parts.iter().sum::<f64>()
+                    } else {
+                        partial(gs)
+                    }
+                }
+                _ => g.to_dtype(candle_core::DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?,
+            };
+        }
+        Ok(total.sqrt())
+    }
+
+    /// [`Adam::step`] on the gradients multiplied by `scale` (the clipping factor).
+    pub fn step_scaled(&mut self, grads: &GradStore, lr: f64, scale: f64) -> Result<()> {
         self.step += 1;
         let t = self.step as i32;
         let bc1 = 1.0 - self.cfg.beta1.powi(t);
@@ -159,11 +211,19 @@ impl Adam {
                         eps: self.cfg.eps as f32,
                         bc1: bc1 as f32,
                         bc2_sqrt: bc2.sqrt() as f32,
+                        gscale: scale as f32,
                     };
                     var.as_tensor().inplace_op1(&op)?;
                 }
                 Moments::Device(m, v) => {
                     let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
+                    let scaled;
+                    let g = if scale == 1.0 {
+                        g
+                    } else {
+                        scaled = (g * scale)?;
+                        &scaled
+                    };
                     let nm = ((&*m * b1)? + (g * (1.0 - b1))?)?;
                     let nv = ((&*v * b2)? + (g.sqr()? * (1.0 - b2))?)?;
                     let denom = ((nv.sqrt()? / bc2.sqrt())? + self.cfg.eps)?;
@@ -260,5 +320,43 @@ mod tests {
         let worst = got.iter().zip(&p).map(|(a, b)| (*a as f64 - b).abs()).fold(0.0, f64::max);
         assert!(worst < 1e-5, "max deviation {worst}");
         assert_eq!(adam.step_count(), 3);
+    }
+
+    /// The gradient norm equals the f64 norm of the gradient, and is the same whatever the
+    /// thread count; a clipped step equals a step on the scaled gradient.
+    #[test]
+    fn grad_norm_is_exact_and_clipping_scales_the_gradient() {
+        let n = 50_000;
+        let p0: Vec<f32> = (0..n).map(|i| ((i as f32) * 0.21).sin()).collect();
+        let make = || Var::from_slice(&p0, n, &Device::Cpu).unwrap();
+        let loss_of = |var: &Var| (var.as_tensor().sqr().unwrap() * 1.5).unwrap().sum_all().unwrap();
+        let (va, vb) = (make(), make());
+        let mut a = Adam::new(vec![("p".into(), va.clone())], AdamConfig::default()).unwrap();
+        let mut b = Adam::new(vec![("p".into(), vb.clone())], AdamConfig::default()).unwrap();
+        let ga = loss_of(&va).backward().unwrap();
+        let want = p0.iter().map(|&x| (3.0 * f64::from(x)).powi(2)).sum::<f64>().sqrt();
+        let got = a.grad_norm(&ga).unwrap();
+        assert!((got - want).abs() < 1e-9 * want, "{got} vs {want}");
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        assert_eq!(one.install(|| a.grad_norm(&ga).unwrap()).to_bits(), got.to_bits());
+        // Clipped update with factor 0.25 vs an update on a loss a quarter as steep.
+        a.step_scaled(&ga, 1e-2, 0.25).unwrap();
+        let gb = (loss_of(&vb) * 0.25).unwrap().backward().unwrap();
+        b.step(&gb, 1e-2).unwrap();
+        let (pa, pb): (Vec<f32>, Vec<f32>) = (va.as_tensor().to_vec1().unwrap(), vb.as_tensor().to_vec1().unwrap());
+        let worst = pa.iter().zip(&pb).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max);
+        assert!(worst < 1e-6, "clipped and pre-scaled updates differ by {worst}");
+        assert_ne!(pa, p0, "the step moved the parameters");
+        // Adam's update hardly depends on the gradient's scale; its first moment does.
+        let m: Vec<f32> = a.state_tensors().unwrap()["m.p"].to_vec1().unwrap();
+        let worst = m
+            .iter()
+            .zip(&p0)
+            .map(|(m, p)| (f64::from(*m) - 0.1 * 0.25 * 3.0 * f64::from(*p)).abs())
+            .fold(0.0, f64::max);
+        assert!(worst < 1e-6, "first moment off the clipped gradient by {worst}");
+        // A NaN anywhere makes the norm NaN.
+        let bad = (va.as_tensor() * f64::NAN).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(a.grad_norm(&bad).unwrap().is_nan());
     }
 }

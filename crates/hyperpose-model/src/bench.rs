@@ -6,10 +6,12 @@ use candle_core::Device;
 use hyperpose_data::Batch;
 use so3_grid::HopfGrid;
 
-use crate::config::{ModelConfig, TrainConfig};
+use crate::adam::{Adam, AdamConfig};
+use crate::config::{Kernels, ModelConfig, TrainConfig};
 use crate::error::{ModelError, Result};
 use crate::head::HeadConfig;
 use crate::model::Model;
+use crate::ops::profile;
 use crate::resnet::BackboneKind;
 use crate::train::Trainer;
 
@@ -46,22 +48,34 @@ pub struct TrainStepBench {
 
 /// Seconds per full training step (forward, backward, Adam) on random images.
 pub fn train_step(b: &TrainStepBench) -> Result<Vec<f64>> {
-    crate::alloc::tune_allocator();
-    let cfg = TrainConfig {
-        model: ModelConfig { backbone: b.backbone, head: b.head.clone(), ..ModelConfig::default() },
+    train_step_kernels(b, Kernels::default())
+}
+
+fn bench_config(b: &TrainStepBench, kernels: Kernels) -> TrainConfig {
+    TrainConfig {
+        model: ModelConfig { backbone: b.backbone, head: b.head.clone(), kernels, ..ModelConfig::default() },
         batch_size: b.batch,
         image_size: b.size,
         queries: b.queries,
         iterations: 1_000_000,
         device: b.device.clone(),
         ..TrainConfig::default()
-    };
-    let mut t = Trainer::new(cfg)?;
+    }
+}
+
+fn bench_batch(b: &TrainStepBench) -> Batch {
     let n = b.batch * 3 * b.size * b.size;
     let images: Vec<f32> = (0..n).map(|i| ((i as u64 * 2_654_435_761) % 1000) as f32 / 1000.0).collect();
     let rotations = so3_grid::uniform_rotations(1, b.batch).iter().map(so3_grid::to_row_major_f32).collect();
-    let batch =
-        Batch { images, batch_size: b.batch, height: b.size, width: b.size, rotations, labels: vec![0; b.batch] };
+    Batch { images, batch_size: b.batch, height: b.size, width: b.size, rotations, labels: vec![0; b.batch] }
+}
+
+/// [`train_step`] with a chosen implementation of the layers (to compare the fused CPU
+/// kernels with candle's ops).
+pub fn train_step_kernels(b: &TrainStepBench, kernels: Kernels) -> Result<Vec<f64>> {
+    crate::alloc::tune_allocator();
+    let mut t = Trainer::new(bench_config(b, kernels))?;
+    let batch = bench_batch(b);
     t.train_step(&batch)?;
     let mut times = Vec::with_capacity(b.runs);
     for _ in 0..b.runs.max(1) {
@@ -70,6 +84,80 @@ pub fn train_step(b: &TrainStepBench) -> Result<Vec<f64>> {
         times.push(s.elapsed().as_secs_f64());
     }
     Ok(times)
+}
+
+/// One region of a [`train_step_profile`], per step.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RegionLine {
+    /// Region: an op (`head.fwd`, `conv.bwd`, …) or a coarse phase (`phase.…`).
+    pub region: &'static str,
+    /// Seconds per step (inclusive of nested regions).
+    pub seconds_per_step: f64,
+    /// Times entered per step.
+    pub calls_per_step: f64,
+    /// `seconds_per_step` over the mean step time.
+    pub share: f64,
+}
+
+/// Per-region profile of the training step of [`train_step`]: its step times and one line per
+/// region, largest first.
+///
+/// The step is [`Trainer::train_step`]'s sequence written out here so that the phases it has
+/// no hooks for can be timed: `phase.queries` (drawing the queries), `phase.embedding`,
+/// `phase.trunk_forward`, `phase.head_forward`, `phase.loss` (timed inside
+/// [`Model::loss`]), `phase.backward` (all of `loss.backward()`) and `phase.adam`. The op
+/// regions come from the fused kernels' own [`profile::scope`] guards.
+pub fn train_step_profile(b: &TrainStepBench, kernels: Kernels) -> Result<(Vec<f64>, Vec<RegionLine>)> {
+    crate::alloc::tune_allocator();
+    let cfg = bench_config(b, kernels);
+    let device = crate::train::device_for(&cfg.device)?;
+    let model = Model::new(&cfg.model, &device, cfg.seed)?;
+    let mut adam = Adam::new(model.params().trainable(), AdamConfig::default())?;
+    let batch = bench_batch(b);
+    let mut step = |i: u64| -> Result<f64> {
+        let s = Instant::now();
+        let queries = profile::time("phase.queries", || {
+            let mut v = Vec::with_capacity(batch.batch_size * cfg.queries);
+            for (k, gt) in batch.rotations.iter().enumerate() {
+                v.extend(crate::train::make_queries(cfg.seed, i, k, cfg.queries, gt, None));
+            }
+            v
+        });
+        let images = model.images_tensor(&batch.images, batch.batch_size, batch.height, batch.width)?;
+        let loss = model.loss(&images, &queries)?;
+        std::hint::black_box(loss.to_scalar::<f32>()?);
+        let grads = profile::time("phase.backward", || loss.backward())?;
+        profile::time("phase.adam", || adam.step(&grads, cfg.lr_at(i)))?;
+        Ok(s.elapsed().as_secs_f64())
+    };
+    step(0)?;
+    let was = profile::enabled();
+    profile::enable(true);
+    let _ = profile::take();
+    let runs = b.runs.max(1);
+    let mut times = Vec::with_capacity(runs);
+    for i in 0..runs {
+        match step(1 + i as u64) {
+            Ok(t) => times.push(t),
+            Err(e) => {
+                profile::enable(was);
+                return Err(e);
+            }
+        }
+    }
+    profile::enable(was);
+    let mean = times.iter().sum::<f64>() / runs as f64;
+    let n = runs as f64;
+    let lines = profile::take()
+        .into_iter()
+        .map(|e| RegionLine {
+            region: e.name,
+            seconds_per_step: e.seconds / n,
+            calls_per_step: e.calls as f64 / n,
+            share: e.seconds / n / mean,
+        })
+        .collect();
+    Ok((times, lines))
 }
 
 /// Seconds to compute one image's log density over the grid of `level` (positional

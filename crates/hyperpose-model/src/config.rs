@@ -120,6 +120,10 @@ pub struct TrainConfig {
     pub eval_images_per_shape: usize,
     /// Grid level that normalises that evaluation's densities (3: 36 864 rotations).
     pub eval_grid_level: u32,
+    /// Clip the gradient to this global L2 norm (over all trainable parameters) before the
+    /// Adam update; `None` (the default, as in the paper) leaves it alone. The norm is
+    /// computed every step either way: a non-finite one stops the run.
+    pub grad_clip: Option<f64>,
 }
 
 /// Kind of dataset at [`TrainConfig::data`].
@@ -159,6 +163,7 @@ impl Default for TrainConfig {
             eval_every: 0,
             eval_images_per_shape: 4,
             eval_grid_level: 3,
+            grad_clip: None,
         }
     }
 }
@@ -209,6 +214,11 @@ impl TrainConfig {
         }
         if !(self.lr.is_finite() && self.lr > 0.0) {
             return bad(format!("lr must be a positive number, got {}", self.lr));
+        }
+        if let Some(c) = self.grad_clip {
+            if !(c.is_finite() && c > 0.0) {
+                return bad(format!("grad_clip must be a positive number (or left out), got {c}"));
+            }
         }
         if self.log_every == 0 {
             return bad("log_every must be at least 1".into());
@@ -281,6 +291,13 @@ mod tests {
         assert!(e.contains("bad.toml") && e.contains("batch_size"), "{e}");
         let e = TrainConfig::from_toml("[model]\nbackbone = \"resnet7\"\n", p).unwrap_err().to_string();
         assert!(e.contains("resnet7"), "{e}");
+        let e = TrainConfig::from_toml("grad_clip = -1.0\n", p).unwrap_err().to_string();
+        assert!(e.contains("bad.toml") && e.contains("grad_clip"), "{e}");
+        let e = TrainConfig::from_toml("grad_clip = nan\n", p).unwrap_err().to_string();
+        assert!(e.contains("grad_clip"), "{e}");
+        let e = TrainConfig::from_toml("grad_clipp = 1.0\n", p).unwrap_err().to_string();
+        assert!(e.contains("grad_clipp"), "{e}");
+        assert_eq!(TrainConfig::from_toml("grad_clip = 2.5\n", p).unwrap().grad_clip, Some(2.5));
     }
 
     #[test]
@@ -291,6 +308,7 @@ mod tests {
                 embedding: EmbeddingConfig::Gaussian { features: 16, sigma: 2.0, seed: 3 },
                 ..ModelConfig::default()
             },
+            grad_clip: Some(1.0),
             ..TrainConfig::default()
         };
         let back = TrainConfig::from_toml(&cfg.to_toml(), Path::new("x.toml")).unwrap();

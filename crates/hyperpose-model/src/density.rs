@@ -7,6 +7,10 @@
 //! feature, single-threaded per chunk) into a cache-resident buffer and
 //! reducing bias + ReLU + dot with `w2` immediately, so the `[N×H]` hidden layer (2.4 GB at
 //! L5) is never materialised and memory stays at a few MB per thread.
+//!
+//! On the Hopf grid with a positional encoding, `orbit_logits` (used by the model's grid
+//! entry points) also uses the grid's sign symmetries: one shared set of products serves 8
+//! rotations, an eighth of the first layer's FLOPs.
 
 use rayon::prelude::*;
 
@@ -71,6 +75,30 @@ impl CpuMlp {
                 gemm::Parallelism::None,
             );
         }
+    }
+}
+
+/// One image prepared for repeated density queries (the grid, the annotations, the 100
+/// steps of a refinement): with the hypernetwork head on the CPU its generated MLP is copied
+/// out of candle once, instead of regenerating it (a `[F × 18 752]` product) on every call.
+/// Made by `Model::prepare`.
+#[derive(Debug, Clone)]
+pub struct PreparedImage {
+    /// The image's feature vector `[1, F]` (for the generic path).
+    pub(crate) features: candle_core::Tensor,
+    /// Its generated MLP, when the fast CPU path applies.
+    pub(crate) mlp: Option<CpuMlp>,
+}
+
+impl PreparedImage {
+    /// The feature vector `[1, F]`.
+    pub fn features(&self) -> &candle_core::Tensor {
+        &self.features
+    }
+
+    /// The generated MLP on the CPU (hypernetwork head on the CPU only).
+    pub fn mlp(&self) -> Option<&CpuMlp> {
+        self.mlp.as_ref()
     }
 }
 
@@ -142,8 +170,10 @@ pub fn logsumexp(x: &[f32]) -> f64 {
     if !max.is_finite() {
         return max;
     }
-    let s: f64 = x.par_iter().map(|&v| (v as f64 - max).exp()).sum();
-    max + s.ln()
+    // Fixed chunks summed in order: the same bits whatever rayon's work splitting (max is
+    // exact in any order, a float sum is not).
+    let partial: Vec<f64> = x.par_chunks(1 << 14).map(|c| c.iter().map(|&v| (v as f64 - max).exp()).sum()).collect();
+    max + partial.iter().sum::<f64>().ln()
 }
 
 /// Matrix entries (row-major index) in the first column of a rotation.
@@ -154,12 +184,30 @@ const REST: [usize; 6] = [1, 2, 4, 5, 7, 8];
 /// Logits of every rotation of `grid` under `mlp` with a positional encoding (`freqs`,
 /// `sin_first` as in [`crate::embedding::sin_cos_fast`]'s users), in grid index order.
 ///
+/// Uses the grid's sign symmetries ([`orbit_logits`]) when the grid has them, else
+/// [`mlp_logits_grid_pixels`].
+pub(crate) fn mlp_logits_grid(
+    mlp: &CpuMlp,
+    freqs: &[f32],
+    sin_first: bool,
+    grid: &so3_grid::HopfGrid,
+    rotations: &[[f32; 9]],
+) -> Vec<f32> {
+    match GridOrbits::new(grid, rotations) {
+        Some(orbits) => orbit_logits(mlp, freqs, sin_first, &orbits, rotations),
+        None => mlp_logits_grid_pixels(mlp, freqs, sin_first, grid, rotations),
+    }
+}
+
+/// Logits of every rotation of `grid` under `mlp` with a positional encoding, one sphere
+/// pixel at a time.
+///
 /// Uses the grid's structure: `R = Rx(azimuth)·Rz(polar)·Rx(tilt)`, so `R e₀` — the matrix's
 /// first column — does not depend on the tilt (`Rx(t) e₀ = e₀`). For one sphere pixel, all
 /// `6·2^L` tilts share the 24 embedding features of those three entries; their contribution
 /// `γ₀·W1₀` is folded into the hidden bias once per pixel, and the gemm runs over the other 48
 /// features only: a third fewer FLOPs than [`mlp_logits`].
-pub(crate) fn mlp_logits_grid(
+pub(crate) fn mlp_logits_grid_pixels(
     mlp: &CpuMlp,
     freqs: &[f32],
     sin_first: bool,
@@ -283,5 +331,525 @@ impl PixelCtx<'_> {
         }
         self.rest.gemm_into(&bufs.emb, &mut bufs.hid, e1);
         epilogue(&bufs.hid, &bufs.bias, &self.rest.w2, self.rest.b2, out);
+    }
+}
+
+/// Seconds of the per-pixel grid kernel and of the sign-orbit kernel (interleaved runs, so
+/// that both see the same machine load) for one random 72→256→1 MLP with the paper's
+/// positional encoding on the grid of `level`; grid rotations are made outside the timing.
+/// For `cargo bench -p hyperpose-model --bench model` (`HYPERPOSE_BENCH=density-kernels`).
+pub fn compare_grid_kernels(level: u32, runs: usize) -> Result<[Vec<f64>; 2], so3_grid::GridError> {
+    use rand::{Rng, SeedableRng};
+    let grid = so3_grid::HopfGrid::new(level)?;
+    let rot = grid.rotations_row_major_f32();
+    let freqs: Vec<f32> = (0..4).map(|j| std::f32::consts::PI * 2f32.powf(j as f32 / 4.0)).collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+    let mut v = |n: usize, s: f32| -> Vec<f32> { (0..n).map(|_| rng.random_range(-s..s)).collect() };
+    let mlp = CpuMlp { w1: v(72 * 256, 0.2), b1: v(256, 0.5), w2: v(256, 0.1), b2: 0.0 };
+    let mut times = [Vec::new(), Vec::new()];
+    for _ in 0..runs.max(1) {
+        let s = std::time::Instant::now();
+        std::hint::black_box(mlp_logits_grid_pixels(&mlp, &freqs, false, &grid, &rot));
+        times[0].push(s.elapsed().as_secs_f64());
+        let s = std::time::Instant::now();
+        std::hint::black_box(mlp_logits_grid(&mlp, &freqs, false, &grid, &rot));
+        times[1].push(s.elapsed().as_secs_f64());
+    }
+    Ok(times)
+}
+
+/// Row signs of the four left multiplications that map the grid onto itself: the identity,
+/// `diag(1, −1, −1) = Rx(π)` (azimuth + π) and `diag(−1, 1, −1)`, `diag(−1, −1, 1)` (the
+/// reflections of the polar angle `θ → π − θ`, with the azimuth negated, combined with half a
+/// turn of tilt).
+const ROW_SIGNS: [[f32; 3]; 4] = [[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]];
+
+/// Tolerance on rotation entries when matching grid rotations (f32 rounding is ≈ 1e-7).
+const MATCH_TOL: f32 = 1e-5;
+
+/// Four sphere pixels related by [`ROW_SIGNS`].
+#[derive(Debug, Clone, Copy)]
+struct Orbit {
+    /// The pixel whose rotations are embedded.
+    rep: u32,
+    /// `pixels[g]`: the pixel whose rotations are `ROW_SIGNS[g] · R(rep, ·)`.
+    pixels: [u32; 4],
+    /// Whether member `g`'s tilt `k` matches the representative's tilt `k + ntilt/2`, i.e.
+    /// its last two columns carry an extra sign: `R(pixels[g], k) = S_g R(rep, k) diag(1, −1, −1)`.
+    half: [bool; 4],
+}
+
+/// The grid's pixels grouped into sign orbits, see [`orbit_logits`].
+#[derive(Debug)]
+pub(crate) struct GridOrbits {
+    npix: usize,
+    ntilt: usize,
+    orbits: Vec<Orbit>,
+}
+
+impl GridOrbits {
+    /// Groups the pixels of `grid` (whose rotations, in index order, are `rotations`), or
+    /// `None` if the rotations do not have the expected symmetry (then the caller uses the
+    /// per-pixel kernel).
+    pub(crate) fn new(grid: &so3_grid::HopfGrid, rotations: &[[f32; 9]]) -> Option<GridOrbits> {
+        let (npix, ntilt) = (grid.num_pixels(), grid.num_tilts());
+        if ntilt % 2 != 0 || rotations.len() != npix * ntilt {
+            return None;
+        }
+        let h = ntilt / 2;
+        let col0 = |p: usize| COL0.map(|i| rotations[p][i]);
+        let rest = |idx: usize| REST.map(|i| rotations[idx][i]);
+        // Pixel centres are ≥ 0.016 apart up to level 6, far more than a bin of 1/4096: a bin
+        // holds at most one pixel, and a rounding that crosses a bin edge is caught by the
+        // neighbour search.
+        const BINS: f32 = 4096.0;
+        let key = |c: [f32; 3]| c.map(|v| (v * BINS).round() as i32);
+        let mut map = std::collections::HashMap::with_capacity(npix);
+        for p in 0..npix {
+            if map.insert(key(col0(p)), p).is_some() {
+                return None;
+            }
+        }
+        let find = |c: [f32; 3]| -> Option<usize> {
+            let close = |q: usize| col0(q).iter().zip(&c).all(|(a, b)| (a - b).abs() < MATCH_TOL);
+            let k = key(c);
+            if let Some(&q) = map.get(&k).filter(|&&q| close(q)) {
+                return Some(q);
+            }
+            for d in 0..27 {
+                let n = [k[0] + d % 3 - 1, k[1] + (d / 3) % 3 - 1, k[2] + d / 9 - 1];
+                if let Some(&q) = map.get(&n).filter(|&&q| close(q)) {
+                    return Some(q);
+                }
+            }
+            None
+        };
+        let checked_tilts = [0, 1, h - 1, h, ntilt - 1];
+        let mut assigned = vec![false; npix];
+        let mut orbits = Vec::with_capacity(npix / 4 + 1);
+        for p in 0..npix {
+            if assigned[p] {
+                continue;
+            }
+            let c = col0(p);
+            let mut orbit = Orbit { rep: p as u32, pixels: [0; 4], half: [false; 4] };
+            for (g, s) in ROW_SIGNS.iter().enumerate() {
+                let q = find([s[0] * c[0], s[1] * c[1], s[2] * c[2]])?;
+                let matches = |sign: f32| {
+                    checked_tilts.iter().all(|&k| {
+                        let (a, b) = (rest(k * npix + p), rest(k * npix + q));
+                        (0..6).all(|e| (b[e] - sign * s[e / 2] * a[e]).abs() < MATCH_TOL)
+                    })
+                };
+                orbit.half[g] = if matches(1.0) {
+                    false
+                } else if matches(-1.0) {
+                    true
+                } else {
+                    return None;
+                };
+                orbit.pixels[g] = q as u32;
+            }
+            // Orbits must partition the pixels (parallel tasks write disjoint outputs).
+            for g in 0..4 {
+                let q = orbit.pixels[g] as usize;
+                if assigned[q] && !orbit.pixels[..g].contains(&orbit.pixels[g]) {
+                    return None;
+                }
+                assigned[q] = true;
+            }
+            orbits.push(orbit);
+        }
+        Some(GridOrbits { npix, ntilt, orbits })
+    }
+}
+
+/// A raw output pointer shared by tasks that write disjoint indices.
+#[derive(Clone, Copy)]
+struct SharedOut(*mut f32);
+// SAFETY: only used by `orbit_logits`, whose tasks write pairwise distinct indices.
+unsafe impl Send for SharedOut {}
+// SAFETY: as above.
+unsafe impl Sync for SharedOut {}
+
+impl SharedOut {
+    /// # Safety
+    /// `i` must be in bounds and written by no other thread.
+    unsafe fn write(&self, i: usize, v: f32) {
+        // SAFETY: guaranteed by the caller.
+        unsafe { *self.0.add(i) = v }
+    }
+}
+
+/// Logits of every grid rotation with a positional encoding, using the grid's sign
+/// symmetries: an eighth of the first layer's FLOPs of [`mlp_logits`].
+///
+/// The last two columns of `R(pixel, tilt)` change sign under half a turn of tilt
+/// (`Rx(t + π) = Rx(t)·diag(1, −1, −1)`), and whole rows change sign between the four pixels
+/// of an orbit (`ROW_SIGNS`). Cosine features are even, so for the representative's first
+/// `ntilt/2` tilts the pre-activations of all 8 related rotations are
+/// `b1 + γ₀W₀ + C·W_c ± S₀W₀' ± S₁W₁' ± S₂W₂'` — the cosine features `C` (24) and the sine
+/// features of the rows 0, 1, 2 of the last two columns (8 each) are shared, only the signs
+/// and the first-column bias `γ₀W₀` (computed exactly per pixel) differ. So the four
+/// products run once, as `[ntilt/2 × K]·[K × H]` gemms, for 8 outputs each.
+fn orbit_logits(mlp: &CpuMlp, freqs: &[f32], sin_first: bool, orbits: &GridOrbits, rotations: &[[f32; 9]]) -> Vec<f32> {
+    let hd = mlp.hidden();
+    let m = freqs.len();
+    let (npix, ntilt) = (orbits.npix, orbits.ntilt);
+    let half = ntilt / 2;
+    let (cos_off, sin_off) = if sin_first { (9, 0) } else { (0, 9) };
+    // Feature order per representative row: cosines of the six last-column entries per
+    // frequency, then the sines of row 0's two entries per frequency, then row 1's, row 2's.
+    let mut idx = Vec::with_capacity(12 * m);
+    for j in 0..m {
+        idx.extend(REST.iter().map(|&i| 18 * j + cos_off + i));
+    }
+    for row in 0..3 {
+        for j in 0..m {
+            idx.extend(REST[2 * row..2 * row + 2].iter().map(|&i| 18 * j + sin_off + i));
+        }
+    }
+    let mut idx0 = Vec::with_capacity(6 * m);
+    for j in 0..m {
+        for &i in &COL0 {
+            idx0.extend([18 * j + cos_off + i, 18 * j + sin_off + i]);
+        }
+    }
+    let rows_of = |idx: &[usize]| -> Vec<f32> {
+        idx.iter().flat_map(|&d| mlp.w1[d * hd..(d + 1) * hd].iter().copied()).collect()
+    };
+    let (w_rest, w_col0) = (rows_of(&idx), rows_of(&idx0));
+    let e = 12 * m;
+    let ctx =
+        OrbitCtx { freqs, b1: &mlp.b1, w2: &mlp.w2, b2: mlp.b2, w_rest: &w_rest, w_col0: &w_col0, rotations, npix };
+    let mut out = vec![0f32; npix * ntilt];
+    let ptr = SharedOut(out.as_mut_ptr());
+    orbits.orbits.par_iter().for_each_init(
+        || OrbitBufs {
+            vals: vec![0f32; half * 6],
+            sin: vec![0f32; half * 6],
+            cos: vec![0f32; half * 6],
+            feat: vec![0f32; half * e],
+            prods: vec![0f32; 4 * half * hd],
+            bias: vec![0f32; 4 * hd],
+            sums: vec![[[0f32; 2]; 4]; half],
+        },
+        |bufs, orbit| {
+            ctx.orbit(orbit, bufs);
+            for (k, s) in bufs.sums.iter().enumerate() {
+                for (g, pair) in s.iter().enumerate() {
+                    for (neg, &v) in pair.iter().enumerate() {
+                        let tilt = k + half * (neg ^ orbit.half[g] as usize);
+                        let i = tilt * npix + orbit.pixels[g] as usize;
+                        // SAFETY: `i < npix·ntilt = out.len()`; orbits partition the pixels
+                        // (checked in `GridOrbits::new`), so no other task writes index `i`.
+                        unsafe { ptr.write(i, v) };
+                    }
+                }
+            }
+        },
+    );
+    out
+}
+
+struct OrbitCtx<'a> {
+    freqs: &'a [f32],
+    b1: &'a [f32],
+    w2: &'a [f32],
+    b2: f32,
+    w_rest: &'a [f32],
+    w_col0: &'a [f32],
+    rotations: &'a [[f32; 9]],
+    npix: usize,
+}
+
+struct OrbitBufs {
+    vals: Vec<f32>,
+    sin: Vec<f32>,
+    cos: Vec<f32>,
+    feat: Vec<f32>,
+    prods: Vec<f32>,
+    bias: Vec<f32>,
+    sums: Vec<RowLogits>,
+}
+
+/// Logits of one representative row's 8 related rotations, `[member][sign of the sines]`.
+type RowLogits = [[f32; 2]; 4];
+
+impl OrbitCtx<'_> {
+    /// Logits for the representative's tilts `0..ntilt/2` into `bufs.sums`.
+    fn orbit(&self, orbit: &Orbit, bufs: &mut OrbitBufs) {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+                // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+                return unsafe { self.orbit_avx2(orbit, bufs) };
+            }
+        }
+        self.orbit_generic(orbit, bufs)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2,fma")]
+    unsafe fn orbit_avx2(&self, orbit: &Orbit, bufs: &mut OrbitBufs) {
+        self.orbit_generic(orbit, bufs)
+    }
+
+    #[inline(always)]
+    fn orbit_generic(&self, orbit: &Orbit, bufs: &mut OrbitBufs) {
+        let hd = self.b1.len();
+        let m = self.freqs.len();
+        let e = 12 * m;
+        let half = bufs.vals.len() / 6;
+        let p = orbit.rep as usize;
+        // Each member's exact first-column bias.
+        for (g, bias) in bufs.bias.chunks_exact_mut(hd).enumerate() {
+            let r = &self.rotations[orbit.pixels[g] as usize];
+            bias.copy_from_slice(self.b1);
+            let mut k = 0;
+            for &f in self.freqs {
+                for &i in &COL0 {
+                    let (s, c) = crate::embedding::sin_cos_fast(f * r[i]);
+                    let wc = &self.w_col0[k * hd..(k + 1) * hd];
+                    let ws = &self.w_col0[(k + 1) * hd..(k + 2) * hd];
+                    for ((b, wc), ws) in bias.iter_mut().zip(wc).zip(ws) {
+                        *b += c * wc + s * ws;
+                    }
+                    k += 2;
+                }
+            }
+        }
+        // The representative's last-column features.
+        for t in 0..half {
+            let r = &self.rotations[t * self.npix + p];
+            for (a, &i) in REST.iter().enumerate() {
+                bufs.vals[t * 6 + a] = r[i];
+            }
+        }
+        for (j, &f) in self.freqs.iter().enumerate() {
+            for ((x, s), c) in bufs.vals.iter().zip(&mut bufs.sin).zip(&mut bufs.cos) {
+                (*s, *c) = crate::embedding::sin_cos_fast(f * x);
+            }
+            for (t, row) in bufs.feat.chunks_exact_mut(e).enumerate() {
+                row[6 * j..6 * j + 6].copy_from_slice(&bufs.cos[6 * t..6 * t + 6]);
+                for r in 0..3 {
+                    let at = 6 * m + 2 * m * r + 2 * j;
+                    row[at..at + 2].copy_from_slice(&bufs.sin[6 * t + 2 * r..6 * t + 2 * r + 2]);
+                }
+            }
+        }
+        // The four shared products: cosines (6m features) and each row's sines (2m).
+        let groups = [(0, 6 * m), (6 * m, 2 * m), (8 * m, 2 * m), (10 * m, 2 * m)];
+        for (g, &(start, k)) in groups.iter().enumerate() {
+            gemm_row_major(
+                half,
+                hd,
+                k,
+                &bufs.feat[start..],
+                e,
+                &self.w_rest[start * hd..(start + k) * hd],
+                &mut bufs.prods[g * half * hd..(g + 1) * half * hd],
+            );
+        }
+        let (pc, rest) = bufs.prods.split_at(half * hd);
+        let (p0, rest) = rest.split_at(half * hd);
+        let (p1, p2) = rest.split_at(half * hd);
+        for (t, sums) in bufs.sums.iter_mut().enumerate() {
+            let r = t * hd..(t + 1) * hd;
+            let prods = [&pc[r.clone()], &p0[r.clone()], &p1[r.clone()], &p2[r]];
+            *sums = orbit_epilogue(prods, &bufs.bias, self.w2, self.b2);
+        }
+    }
+}
+
+/// `c [rows×n] = a [rows×k] (row stride a_rs) · b [k×n]`, all row-major.
+fn gemm_row_major(rows: usize, n: usize, k: usize, a: &[f32], a_rs: usize, b: &[f32], c: &mut [f32]) {
+    assert!(rows == 0 || (a.len() >= (rows - 1) * a_rs + k && b.len() >= k * n && c.len() >= rows * n), "gemm shapes");
+    // SAFETY: the assertion above checks that the pointers cover the three matrices with the
+    // given strides (column stride 1).
+    unsafe {
+        gemm::gemm(
+            rows,
+            n,
+            k,
+            c.as_mut_ptr(),
+            1,
+            n as isize,
+            false,
+            a.as_ptr(),
+            1,
+            a_rs as isize,
+            b.as_ptr(),
+            1,
+            n as isize,
+            0.0f32,
+            1.0f32,
+            false,
+            false,
+            false,
+            gemm::Parallelism::None,
+        );
+    }
+}
+
+/// The 8 logits of one representative row from its products `[C·W_c, S₀W₀', S₁W₁', S₂W₂']`
+/// and the members' biases `[4×H]`: member `g` adds `±ROW_SIGNS[g]·(S₀W₀', S₁W₁', S₂W₂')`.
+#[inline(always)]
+fn orbit_epilogue(prods: [&[f32]; 4], bias: &[f32], w2: &[f32], b2: f32) -> RowLogits {
+    assert!(prods.iter().all(|p| p.len() == w2.len()) && bias.len() == 4 * w2.len(), "epilogue shapes");
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports AVX2 and FMA (checked just above); the shapes are
+            // checked by the assertion.
+            return unsafe { orbit_epilogue_avx2(prods, bias, w2, b2) };
+        }
+    }
+    orbit_epilogue_tail(prods, bias, w2, [[b2; 2]; 4], 0)
+}
+
+/// [`orbit_epilogue`] in 8-lane AVX registers (written with intrinsics: the auto-vectoriser
+/// kept the 64 partial sums in memory, one scalar at a time).
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn orbit_epilogue_avx2(prods: [&[f32]; 4], bias: &[f32], w2: &[f32], b2: f32) -> RowLogits {
+    use std::arch::x86_64::*;
+    let hd = w2.len();
+    let main = hd - hd % 8;
+    let zero = _mm256_setzero_ps();
+    let mut acc = [zero; 8];
+    let ld = |x: &[f32], j: usize| {
+        debug_assert!(j + 8 <= x.len());
+        // SAFETY: every call below reads 8 floats inside `x`: j + 8 ≤ main ≤ H for the
+        // products and w2, and g·H + j + 8 ≤ 4H for the biases.
+        unsafe { _mm256_loadu_ps(x.as_ptr().add(j)) }
+    };
+    for jb in (0..main).step_by(8) {
+        let c = ld(prods[0], jb);
+        let a0 = ld(prods[1], jb);
+        let a1 = ld(prods[2], jb);
+        let a2 = ld(prods[3], jb);
+        let w = ld(w2, jb);
+        let s = _mm256_add_ps(a1, a2);
+        let d = _mm256_sub_ps(a1, a2);
+        let r = [
+            _mm256_add_ps(a0, s),
+            _mm256_sub_ps(a0, s),
+            _mm256_sub_ps(d, a0),
+            _mm256_sub_ps(zero, _mm256_add_ps(a0, d)),
+        ];
+        for g in 0..4 {
+            let t = _mm256_add_ps(ld(bias, g * hd + jb), c);
+            let plus = _mm256_max_ps(_mm256_add_ps(t, r[g]), zero);
+            let minus = _mm256_max_ps(_mm256_sub_ps(t, r[g]), zero);
+            acc[2 * g] = _mm256_fmadd_ps(plus, w, acc[2 * g]);
+            acc[2 * g + 1] = _mm256_fmadd_ps(minus, w, acc[2 * g + 1]);
+        }
+    }
+    let mut out = [[b2; 2]; 4];
+    for (k, a) in acc.iter().enumerate() {
+        let mut lanes = [0f32; 8];
+        // SAFETY: `lanes` holds 8 floats.
+        unsafe { _mm256_storeu_ps(lanes.as_mut_ptr(), *a) };
+        out[k / 2][k % 2] += lanes.iter().sum::<f32>();
+    }
+    orbit_epilogue_tail(prods, bias, w2, out, main)
+}
+
+/// The epilogue's columns `from..H`, added to `out`.
+#[inline(always)]
+fn orbit_epilogue_tail(prods: [&[f32]; 4], bias: &[f32], w2: &[f32], mut out: RowLogits, from: usize) -> RowLogits {
+    let hd = w2.len();
+    for j in from..hd {
+        let (c, a0, a1, a2) = (prods[0][j], prods[1][j], prods[2][j], prods[3][j]);
+        let r = [a0 + a1 + a2, a0 - a1 - a2, a1 - a0 - a2, a2 - a0 - a1];
+        for g in 0..4 {
+            let t = bias[g * hd + j] + c;
+            out[g][0] += (t + r[g]).max(0.0) * w2[j];
+            out[g][1] += (t - r[g]).max(0.0) * w2[j];
+        }
+    }
+    out
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use rand::{Rng, SeedableRng};
+
+    fn random_mlp(e: usize, h: usize, seed: u64) -> CpuMlp {
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        let mut v = |n: usize, s: f32| -> Vec<f32> { (0..n).map(|_| rng.random_range(-s..s)).collect() };
+        CpuMlp { w1: v(e * h, 0.5), b1: v(h, 0.5), w2: v(h, 1.0), b2: 0.3 }
+    }
+
+    #[test]
+    fn vector_epilogue_matches_the_scalar_one() {
+        for h in [8, 21, 256] {
+            let m = random_mlp(6, h, h as u64);
+            let prods = [&m.w1[..h], &m.w1[h..2 * h], &m.w1[2 * h..3 * h], &m.w1[3 * h..4 * h]];
+            let bias = &m.w1[2 * h..6 * h];
+            let fast = orbit_epilogue(prods, bias, &m.w2, m.b2);
+            let slow = orbit_epilogue_tail(prods, bias, &m.w2, [[m.b2; 2]; 4], 0);
+            for (f, s) in fast.as_flattened().iter().zip(slow.as_flattened()) {
+                assert!((f - s).abs() < 1e-4 * (1.0 + s.abs()), "H = {h}: {f} vs {s}");
+            }
+            assert!(slow.as_flattened().iter().any(|&v| (v - m.b2).abs() > 1e-3), "H = {h}: vacuous");
+        }
+    }
+
+    #[test]
+    fn grid_orbits_partition_the_pixels_into_fours() {
+        for level in 0..=4 {
+            let grid = so3_grid::HopfGrid::new(level).unwrap();
+            let rot = grid.rotations_row_major_f32();
+            let o = GridOrbits::new(&grid, &rot).expect("the Hopf grid has the sign symmetries");
+            let mut seen = vec![0u32; grid.num_pixels()];
+            for orbit in &o.orbits {
+                let mut px = orbit.pixels.to_vec();
+                px.sort_unstable();
+                px.dedup();
+                px.iter().for_each(|&p| seen[p as usize] += 1);
+                if level > 0 {
+                    assert_eq!(px.len(), 4, "level {level}: orbit {orbit:?}");
+                }
+            }
+            assert!(seen.iter().all(|&c| c == 1), "level {level}: pixels not partitioned");
+        }
+    }
+
+    #[test]
+    fn grid_orbits_reject_rotations_without_the_symmetry() {
+        let grid = so3_grid::HopfGrid::new(1).unwrap();
+        let mut rot = grid.rotations_row_major_f32();
+        // Perturb one rotation of a tilt the check looks at.
+        rot[grid.num_pixels() + 5][1] += 0.01;
+        assert!(GridOrbits::new(&grid, &rot).is_none());
+        assert!(GridOrbits::new(&grid, &rot[1..]).is_none());
+    }
+
+    #[test]
+    fn orbit_kernel_matches_the_plain_kernels() {
+        for (level, freqs, sin_first, h) in [
+            (0, vec![1.0f32, 2.0], false, 16),
+            (1, vec![3.1, 5.3, 0.7], true, 21),
+            (3, vec![1.0, 2.0, 4.0, 8.0], false, 40),
+        ] {
+            let grid = so3_grid::HopfGrid::new(level).unwrap();
+            let rot = grid.rotations_row_major_f32();
+            let mlp = random_mlp(18 * freqs.len(), h, level as u64);
+            let emb = crate::embedding::CpuEmbedding::Positional { freqs: freqs.clone(), sin_first };
+            let plain = mlp_logits(&mlp, &emb, &rot);
+            let pixels = mlp_logits_grid_pixels(&mlp, &freqs, sin_first, &grid, &rot);
+            let orbits = GridOrbits::new(&grid, &rot).unwrap();
+            let fast = orbit_logits(&mlp, &freqs, sin_first, &orbits, &rot);
+            let (lo, hi) = plain.iter().fold((f32::MAX, f32::MIN), |(l, h), &v| (l.min(v), h.max(v)));
+            assert!(hi - lo > 0.1, "level {level}: logits nearly constant, the comparison would be vacuous");
+            for i in 0..plain.len() {
+                let tol = 1e-4 * (1.0 + plain[i].abs());
+                assert!((fast[i] - plain[i]).abs() < tol, "level {level}, index {i}: {} vs {}", fast[i], plain[i]);
+                assert!((pixels[i] - plain[i]).abs() < tol, "level {level}, index {i}: {} vs {}", pixels[i], plain[i]);
+            }
+        }
     }
 }

@@ -87,6 +87,15 @@ impl Linear {
         let y = if x.rank() == 2 { x.matmul(&w)? } else { x.broadcast_matmul(&w)? };
         y.broadcast_add(&self.bias)
     }
+
+    /// [`Linear::forward`] with the fused CPU op for a `[B, in]` input where `kernels`
+    /// allows it.
+    fn forward_k(&self, x: &Tensor, kernels: Kernels) -> CResult<Tensor> {
+        if x.rank() == 2 && crate::ops::fused(kernels, x) && crate::ops::fused(kernels, &self.weight) {
+            return crate::ops::mlp::linear(x, &self.weight, &self.bias);
+        }
+        self.forward(x)
+    }
 }
 
 /// The parameters of one image's generated MLP.
@@ -107,6 +116,16 @@ impl GeneratedMlp {
     pub fn logits(&self, emb: &Tensor) -> CResult<Tensor> {
         let h = emb.matmul(&self.w1)?.broadcast_add(&self.b1.unsqueeze(1)?)?.relu()?;
         h.matmul(&self.w2.unsqueeze(2)?)?.squeeze(2)?.broadcast_add(&self.b2)
+    }
+
+    /// [`GeneratedMlp::logits`] with the fused CPU op ([`crate::ops::mlp`]) where `kernels`
+    /// allows it for `emb` and the embedding is a constant; candle's ops otherwise.
+    pub fn logits_with(&self, emb: &Tensor, kernels: Kernels) -> CResult<Tensor> {
+        if crate::ops::fused(kernels, emb) && crate::ops::fused(kernels, &self.w1) && !emb.track_op() {
+            let rest = Tensor::cat(&[&self.b1, &self.w2, &self.b2], 1)?;
+            return crate::ops::mlp::generated_mlp_logits(&self.w1, &rest, emb);
+        }
+        self.logits(emb)
     }
 }
 
@@ -172,14 +191,42 @@ impl Head {
         match &self.inner {
             HeadInner::Hyper { w1, rest, emb_dim, hidden } => {
                 let b = features.dim(0)?;
-                let gw1 = w1.forward(features)?.reshape((b, *emb_dim, *hidden))?;
-                let gb1 = rest[0].forward(features)?;
-                let gw2 = rest[1].forward(features)?;
-                let gb2 = rest[2].forward(features)?;
+                let k = self.kernels;
+                let gw1 = w1.forward_k(features, k)?.reshape((b, *emb_dim, *hidden))?;
+                let gb1 = rest[0].forward_k(features, k)?;
+                let gw2 = rest[1].forward_k(features, k)?;
+                let gb2 = rest[2].forward_k(features, k)?;
                 Ok(Some(GeneratedMlp { w1: gw1, b1: gb1, w2: gw2, b2: gb2 }))
             }
             HeadInner::Ipdf { .. } => Ok(None),
         }
+    }
+
+    /// Each image's IPDF MLP as plain CPU arrays, with its feature term folded into the
+    /// first bias (IPDF head only; `None` for the hypernetwork head).
+    pub fn ipdf_cpu(&self, features: &Tensor) -> CResult<Option<Vec<crate::ipdf_cpu::CpuIpdf>>> {
+        let HeadInner::Ipdf { feat, rot, layers, out } = &self.inner else { return Ok(None) };
+        let cpu = candle_core::Device::Cpu;
+        // Weights are stored [out, in]; the kernel wants [in, out].
+        let io = |t: &Tensor| -> CResult<Vec<f32>> { t.t()?.contiguous()?.to_device(&cpu)?.flatten_all()?.to_vec1() };
+        let first: Vec<Vec<f32>> = feat.forward(features)?.broadcast_add(&rot.bias)?.to_device(&cpu)?.to_vec2()?;
+        let w_rot = io(&rot.weight)?;
+        let hidden: Vec<(Vec<f32>, Vec<f32>)> =
+            layers.iter().map(|l| Ok((io(&l.weight)?, l.bias.to_device(&cpu)?.to_vec1()?))).collect::<CResult<_>>()?;
+        let w_out = out.weight.to_device(&cpu)?.flatten_all()?.to_vec1()?;
+        let b_out = out.bias.to_device(&cpu)?.to_vec1::<f32>()?[0];
+        Ok(Some(
+            first
+                .into_iter()
+                .map(|b_first| crate::ipdf_cpu::CpuIpdf {
+                    w_rot: w_rot.clone(),
+                    b_first,
+                    layers: hidden.clone(),
+                    w_out: w_out.clone(),
+                    b_out,
+                })
+                .collect(),
+        ))
     }
 
     /// Whether this is the hypernetwork head.
@@ -191,7 +238,7 @@ impl Head {
     pub fn logits(&self, features: &Tensor, emb: &Tensor) -> CResult<Tensor> {
         match &self.inner {
             HeadInner::Hyper { .. } => match self.generate(features)? {
-                Some(mlp) => mlp.logits(emb),
+                Some(mlp) => mlp.logits_with(emb, self.kernels),
                 None => unreachable!("a hypernetwork head always generates an MLP"),
             },
             HeadInner::Ipdf { feat, rot, layers, out } => {

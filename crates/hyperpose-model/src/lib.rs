@@ -12,6 +12,7 @@
 //! - [`resnet`]: the backbones; [`pool`]: max pooling with an exact gradient;
 //! - [`head`]: the two heads and the hypernetwork's initialisation rule;
 //! - [`adam`]: the fused in-place Adam; [`train`]: the training loop, checkpoints and resume;
+//!   [`budget`]: runs planned to, and stopped at, a wall-clock budget;
 //! - [`density`]: the fused CPU kernel for a generated MLP over millions of rotations.
 //!
 //! ```
@@ -35,12 +36,14 @@
 pub mod adam;
 pub mod alloc;
 pub mod bench;
+pub mod budget;
 pub mod checkpoint;
 pub mod config;
 pub mod density;
 pub mod embedding;
 pub mod error;
 pub mod head;
+pub mod ipdf_cpu;
 mod model;
 pub mod ops;
 pub mod params;

@@ -124,15 +124,18 @@ impl Model {
             return Err(ModelError::Invalid(format!("{} queries for {b} images", queries.len())));
         }
         let q = queries.len() / b;
-        let emb = self.embedding.embed(queries, &[b, q], self.device())?;
+        let emb =
+            crate::ops::profile::time("phase.embedding", || self.embedding.embed(queries, &[b, q], self.device()))?;
+        let _g = crate::ops::profile::scope("phase.head_forward");
         Ok(self.head.logits(features, &emb)?)
     }
 
     /// Training loss: the mean over images of −log softmax of the **last** query of each
     /// image, which the caller has made the ground truth.
     pub fn loss(&self, images: &Tensor, queries: &[[f32; 9]]) -> Result<Tensor> {
-        let f = self.features_t(images, true)?;
+        let f = crate::ops::profile::time("phase.trunk_forward", || self.features_t(images, true))?;
         let logits = self.logits(&f, queries)?;
+        let _g = crate::ops::profile::scope("phase.loss");
         let q = logits.dim(1)?;
         let lsm = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
         Ok(lsm.narrow(1, q - 1, 1)?.mean_all()?.neg()?)
@@ -164,6 +167,10 @@ impl Model {
                 let emb = self.embedding.cpu_snapshot()?;
                 return Ok(mlps.iter().map(|m| mlp_logits(m, &emb, rotations)).collect());
             }
+            if let Some(mlps) = self.head.ipdf_cpu(features)? {
+                let emb = self.embedding.cpu_snapshot()?;
+                return Ok(mlps.iter().map(|m| m.logits(&emb, rotations)).collect());
+            }
         }
         self.logits_at_generic(features, rotations)
     }
@@ -186,6 +193,53 @@ impl Model {
             }
         }
         self.logits_at(features, rotations)
+    }
+
+    /// One image (features `[1, F]`) prepared for repeated queries: the generated MLP is
+    /// copied to the CPU once (hypernetwork head on the CPU).
+    pub fn prepare(&self, features: &Tensor) -> Result<crate::density::PreparedImage> {
+        if features.rank() != 2 || features.dim(0)? != 1 {
+            return Err(ModelError::Invalid(format!(
+                "prepare takes one image's features [1, F], got {:?}",
+                features.dims()
+            )));
+        }
+        let mlp = if self.device().is_cpu() {
+            self.generated_mlps(features)?.and_then(|m| m.into_iter().next())
+        } else {
+            None
+        };
+        Ok(crate::density::PreparedImage { features: features.clone(), mlp })
+    }
+
+    /// [`Model::logits_at`] of a prepared image.
+    pub fn prepared_logits_at(
+        &self,
+        image: &crate::density::PreparedImage,
+        rotations: &[[f32; 9]],
+    ) -> Result<Vec<f32>> {
+        match &image.mlp {
+            Some(mlp) => Ok(mlp_logits(mlp, &self.embedding.cpu_snapshot()?, rotations)),
+            None => Ok(self.logits_at(&image.features, rotations)?.swap_remove(0)),
+        }
+    }
+
+    /// [`Model::logits_on_grid`] of a prepared image.
+    pub fn prepared_logits_on_grid(
+        &self,
+        image: &crate::density::PreparedImage,
+        grid: &HopfGrid,
+        rotations: &[[f32; 9]],
+    ) -> Result<Vec<f32>> {
+        if rotations.len() != grid.len() {
+            return Err(ModelError::Invalid(format!("{} rotations for a grid of {}", rotations.len(), grid.len())));
+        }
+        if let Some(mlp) = &image.mlp {
+            if let crate::embedding::CpuEmbedding::Positional { freqs, sin_first } = self.embedding.cpu_snapshot()? {
+                return Ok(crate::density::mlp_logits_grid(mlp, &freqs, sin_first, grid, rotations));
+            }
+        }
+        self.prepared_logits_at(image, rotations)
     }
 
     /// [`Model::logits_at`] with candle ops only (any device, any head).

@@ -17,6 +17,7 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Kernels;
 use crate::error::{ModelError, Result};
+use crate::ops;
 use crate::params::{Init, ParamStore};
 use crate::pool::max_pool2d;
 
@@ -91,6 +92,26 @@ impl BatchNorm2d {
         Ok(BatchNorm2d { weight, bias, running_mean, running_var })
     }
 
+    /// `relu(bn(x) + residual)` (each part optional) with the fused CPU kernel; training mode
+    /// updates the running statistics as [`BatchNorm2d::forward`] does.
+    fn forward_fused(&self, x: &Tensor, train: bool, residual: Option<&Tensor>, relu: bool) -> CResult<Tensor> {
+        if !train {
+            let (m, v) = (self.running_mean.as_tensor(), self.running_var.as_tensor());
+            return ops::bn::batch_norm_eval(x, &self.weight, &self.bias, m, v, residual, relu, BN_EPS);
+        }
+        let (b, c, h, w) = x.dims4()?;
+        let n = (b * h * w) as f64;
+        let (y, stats) = ops::bn::batch_norm_train(x, &self.weight, &self.bias, residual, relu, BN_EPS)?;
+        let dt = self.running_mean.dtype();
+        let dev = self.running_mean.device();
+        let m = Tensor::from_vec(stats.mean, c, dev)?.to_dtype(dt)?;
+        let v = Tensor::from_vec(stats.var, c, dev)?.to_dtype(dt)?;
+        let unbiased = if n > 1.0 { (v * (n / (n - 1.0)))? } else { v };
+        self.running_mean.set(&((self.running_mean.as_tensor() * (1.0 - BN_MOMENTUM))? + (m * BN_MOMENTUM)?)?)?;
+        self.running_var.set(&((self.running_var.as_tensor() * (1.0 - BN_MOMENTUM))? + (unbiased * BN_MOMENTUM)?)?)?;
+        Ok(y)
+    }
+
     /// Normalises `x` `[B, C, H, W]`: batch statistics when `train` (and updates the running
     /// statistics), running statistics otherwise.
     pub fn forward(&self, x: &Tensor, train: bool) -> CResult<Tensor> {
@@ -152,7 +173,11 @@ impl Conv {
         Ok(Conv { weight, stride, padding })
     }
 
-    fn forward(&self, x: &Tensor) -> CResult<Tensor> {
+    fn forward(&self, x: &Tensor, kernels: Kernels) -> CResult<Tensor> {
+        if ops::fused(kernels, x) {
+            // Computes no input gradient where `x` is a constant (the stem's images).
+            return ops::conv::conv2d(x, &self.weight, self.stride, self.padding);
+        }
         x.conv2d(&self.weight, self.padding, self.stride, 1, 1)
     }
 }
@@ -164,17 +189,35 @@ struct Block {
 }
 
 impl Block {
-    fn forward(&self, x: &Tensor, train: bool) -> CResult<Tensor> {
-        let mut y = x.clone();
+    fn forward(&self, x: &Tensor, train: bool, kernels: Kernels) -> CResult<Tensor> {
         let last = self.convs.len() - 1;
+        if ops::fused(kernels, x) {
+            // conv → bn+relu …, downsample conv → bn, last conv → bn+residual+relu, each
+            // bn fused with what follows it.
+            let identity = match &self.downsample {
+                Some((conv, bn)) => bn.forward_fused(&conv.forward(x, kernels)?, train, None, false)?,
+                None => x.clone(),
+            };
+            let mut y = x.clone();
+            for (i, (conv, bn)) in self.convs.iter().enumerate() {
+                let z = conv.forward(&y, kernels)?;
+                y = if i < last {
+                    bn.forward_fused(&z, train, None, true)?
+                } else {
+                    bn.forward_fused(&z, train, Some(&identity), true)?
+                };
+            }
+            return Ok(y);
+        }
+        let mut y = x.clone();
         for (i, (conv, bn)) in self.convs.iter().enumerate() {
-            y = bn.forward(&conv.forward(&y)?, train)?;
+            y = bn.forward(&conv.forward(&y, kernels)?, train)?;
             if i < last {
                 y = y.relu()?;
             }
         }
         let identity = match &self.downsample {
-            Some((conv, bn)) => bn.forward(&conv.forward(x)?, train)?,
+            Some((conv, bn)) => bn.forward(&conv.forward(x, kernels)?, train)?,
             None => x.clone(),
         };
         (y + identity)?.relu()
@@ -274,10 +317,15 @@ impl ResNet {
             let std = Tensor::from_slice(&IMAGENET_STD, (1, 3, 1, 1), dev)?.to_dtype(images.dtype())?;
             x = x.broadcast_sub(&mean)?.broadcast_div(&std)?;
         }
-        x = self.bn1.forward(&self.conv1.forward(&x)?, train)?.relu()?;
-        x = max_pool2d(&x, 3, 2, 1)?;
+        if ops::fused(self.kernels, &x) {
+            x = self.bn1.forward_fused(&self.conv1.forward(&x, self.kernels)?, train, None, true)?;
+            x = ops::maxpool::max_pool2d(&x, 3, 2, 1)?;
+        } else {
+            x = self.bn1.forward(&self.conv1.forward(&x, self.kernels)?, train)?.relu()?;
+            x = max_pool2d(&x, 3, 2, 1)?;
+        }
         for b in &self.blocks {
-            x = b.forward(&x, train)?;
+            x = b.forward(&x, train, self.kernels)?;
         }
         x.mean(D::Minus1)?.mean(D::Minus1)
     }

@@ -11,9 +11,21 @@
 //! generator seeded by a hash of `(seed, k, b)`. With weights, batch-norm statistics and Adam's
 //! moments in the checkpoint, a resumed run computes exactly what the uninterrupted run does
 //! (on the CPU; GPU kernels need not be deterministic).
+//!
+//! # Faults
+//!
+//! - A non-finite loss or global gradient norm stops the run before the Adam update with an
+//!   error naming the iteration; nothing is written after the last good checkpoint, and a
+//!   checkpoint is never written with non-finite weights.
+//! - [`stop_request`] (set by the CLI's SIGINT/SIGTERM handler) is read once per iteration:
+//!   the run then checkpoints and returns with [`TrainSummary::interrupted`] set.
+//! - A run folder is used by one process at a time ([`RunLock`]); [`train`] refuses a folder
+//!   that already holds a run ([`train_over`] replaces it).
 
 use std::io::{IsTerminal, Write};
 use std::path::{Path, PathBuf};
+use std::sync::atomic::{AtomicUsize, Ordering};
+use std::sync::{Arc, LazyLock};
 use std::time::Instant;
 
 use candle_core::{Device, Tensor};
@@ -25,7 +37,10 @@ use serde::{Deserialize, Serialize};
 use so3_grid::HopfGrid;
 
 use crate::adam::{Adam, AdamConfig};
-use crate::checkpoint::{atomic_write, CheckpointState, CONFIG_FILE, METRICS_FILE, OPTIMIZER_FILE, WEIGHTS_FILE};
+use crate::checkpoint::{
+    atomic_write, remove_leftovers, write_checkpoint, CheckpointState, RunLock, CONFIG_FILE, METRICS_FILE,
+    OPTIMIZER_FILE, STATE_FILE, WEIGHTS_FILE,
+};
 use crate::config::{DataFormat, QueryMode, TrainConfig};
 use crate::error::{ModelError, Result};
 use crate::model::Model;
@@ -50,6 +65,17 @@ pub struct TrainSummary {
     pub losses: Vec<f64>,
     /// Seconds spent in this call.
     pub seconds: f64,
+    /// The run stopped early on a [`stop_request`] (with a checkpoint at `step`).
+    pub interrupted: bool,
+}
+
+static STOP: LazyLock<Arc<AtomicUsize>> = LazyLock::new(|| Arc::new(AtomicUsize::new(0)));
+
+/// The process-wide request to stop training: 0 runs on; any other value (the CLI stores the
+/// signal number) makes a running [`Trainer::run`] checkpoint and return after the current
+/// iteration. An `Arc` so that signal handlers (`signal-hook`) can hold it.
+pub fn stop_request() -> Arc<AtomicUsize> {
+    Arc::clone(&STOP)
 }
 
 /// One line of `metrics.jsonl`.
@@ -171,6 +197,8 @@ pub struct Trainer {
     step: u64,
     grid: Option<Vec<Rotation3<f64>>>,
     seconds: f64,
+    /// Sum and count of the losses since the last metrics line.
+    log_acc: (f64, u64),
 }
 
 impl Trainer {
@@ -190,7 +218,7 @@ impl Trainer {
                 Some(HopfGrid::from_size(cfg.queries).map_err(|e| ModelError::Invalid(e.to_string()))?.rotations())
             }
         };
-        Ok(Trainer { cfg, model, adam, step: 0, grid, seconds: 0.0 })
+        Ok(Trainer { cfg, model, adam, step: 0, grid, seconds: 0.0, log_acc: (0.0, 0) })
     }
 
     /// Restores the last checkpoint of a run folder.
@@ -207,12 +235,22 @@ impl Trainer {
         t.adam.load_state(&opt_path, &moments, state.adam_step)?;
         t.step = state.step;
         t.seconds = state.seconds;
+        t.log_acc = (state.log_loss_sum, state.log_loss_count);
         Ok(t)
     }
 
     /// The model being trained.
     pub fn model(&self) -> &Model {
         &self.model
+    }
+
+    /// Changes the run's length (extending a finished run); the learning-rate schedule
+    /// follows the new length, as if the run had been configured so.
+    pub fn set_iterations(&mut self, iterations: u64) -> Result<()> {
+        let cfg = TrainConfig { iterations, ..self.cfg.clone() };
+        cfg.validate(Path::new("--iterations"))?;
+        self.cfg = cfg;
+        Ok(())
     }
 
     /// The configuration.
@@ -235,38 +273,72 @@ impl Trainer {
         let images = self.model.images_tensor(&batch.images, batch.batch_size, batch.height, batch.width)?;
         let loss = self.model.loss(&images, &queries)?;
         let value = loss.to_scalar::<f32>()? as f64;
+        let iteration = self.step + 1;
         if !value.is_finite() {
-            return Err(ModelError::Invalid(format!("loss became {value} at iteration {}", self.step)));
+            return Err(ModelError::Invalid(format!("the loss became {value} at step {iteration}")));
         }
         let grads = loss.backward()?;
+        // One pass over the gradients serves both the fault check and clipping.
+        let norm = self.adam.grad_norm(&grads)?;
+        if !norm.is_finite() {
+            return Err(ModelError::Invalid(format!(
+                "the gradient norm became {norm} at step {iteration} (loss {value:.6})"
+            )));
+        }
+        let scale = match self.cfg.grad_clip {
+            Some(c) if norm > c => c / norm,
+            _ => 1.0,
+        };
         let lr = self.cfg.lr_at(self.step);
-        self.adam.step(&grads, lr)?;
+        self.adam.step_scaled(&grads, lr, scale)?;
         self.step += 1;
         Ok(value)
     }
 
-    /// Writes weights, optimiser state and `state.json` (last) into `run_dir`.
+    /// Writes weights, optimiser state and `state.json` (the commit, see
+    /// [`crate::checkpoint`]) into `run_dir`. Refuses non-finite weights, so a checkpoint on
+    /// disk is always usable.
     pub fn checkpoint(&self, run_dir: &Path) -> Result<()> {
-        self.model.save_weights(&run_dir.join(WEIGHTS_FILE))?;
+        self.checkpoint_with(run_dir, 0.0, 0)
+    }
+
+    fn checkpoint_with(&self, run_dir: &Path, log_loss_sum: f64, log_loss_count: u64) -> Result<()> {
+        for (name, p) in self.model.params().iter() {
+            let t = p.var.as_tensor();
+            // 0·x is 0 for finite x and NaN for NaN and ±∞; the sum of zeros is exactly 0.
+            let probe = (t * 0.0)?.sum_all()?.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
+            if probe != 0.0 {
+                return Err(ModelError::Invalid(format!(
+                    "parameter `{name}` holds NaN or infinite values at step {}; not writing a checkpoint",
+                    self.step
+                )));
+            }
+        }
         let opt = self.adam.state_tensors()?;
-        let opt_path = run_dir.join(OPTIMIZER_FILE);
-        crate::checkpoint::atomic_write_with(&opt_path, |tmp| {
-            candle_core::safetensors::save(&opt, tmp)
-                .map_err(|e| ModelError::Safetensors { path: opt_path.clone(), message: e.to_string() })
-        })?;
-        CheckpointState {
+        let save_weights = |path: &Path| self.model.save_weights(path);
+        let save_moments = |path: &Path| {
+            crate::checkpoint::atomic_write_with(path, |tmp| {
+                candle_core::safetensors::save(&opt, tmp)
+                    .map_err(|e| ModelError::Safetensors { path: path.to_path_buf(), message: e.to_string() })
+            })
+        };
+        let state = CheckpointState {
             version: 1,
             config: self.cfg.clone(),
             step: self.step,
             adam_step: self.adam.step_count(),
             rng_seed: self.cfg.seed,
             seconds: self.seconds,
-        }
-        .write(run_dir)
+            log_loss_sum,
+            log_loss_count,
+        };
+        write_checkpoint(run_dir, &state, &[(WEIGHTS_FILE, &save_weights), (OPTIMIZER_FILE, &save_moments)])
     }
 
-    /// Runs to the end (or `opts.stop_after`), checkpointing every
-    /// `checkpoint_every` iterations and at the end, appending to `metrics.jsonl`.
+    /// Runs to the end (or `opts.stop_after`, or a [`stop_request`]), checkpointing every
+    /// `checkpoint_every` iterations and at the end, appending to `metrics.jsonl`. A
+    /// numerical fault returns an error naming the step and the last checkpoint, which stays
+    /// as it was.
     pub fn run(&mut self, run_dir: &Path, opts: &TrainOptions) -> Result<TrainSummary> {
         let end = opts.stop_after.map_or(self.cfg.iterations, |s| s.min(self.cfg.iterations));
         let start = Instant::now();
@@ -280,25 +352,38 @@ impl Trainer {
             .map_err(|e| ModelError::io(&metrics_path, e))?;
         let progress = Progress::new(opts.progress, self.step, self.cfg.iterations);
         let mut loader = open_loader(&self.cfg, self.step)?;
-        let (mut acc, mut acc_n) = (0.0, 0u64);
         let eval_set = if self.cfg.eval_every > 0 { Some(EvalSet::new(&self.cfg)?) } else { None };
+        let mut last_checkpoint = CheckpointState::read(run_dir).ok().map(|s| s.step);
+        let mut interrupted = false;
         while self.step < end {
             let batch = loader
                 .next()
                 .ok_or_else(|| ModelError::Data("the data loader stopped".into()))?
                 .map_err(|e| ModelError::Data(e.to_string()))?;
             let lr = self.cfg.lr_at(self.step);
-            let loss = self.train_step(&batch)?;
+            // Numerical faults (reported as Invalid) say what is left on disk.
+            let fault = |e: ModelError, last: Option<u64>| match e {
+                ModelError::Invalid(m) => ModelError::Invalid(format!(
+                    "{m}; training stopped. {}; a lower lr or grad_clip may help",
+                    match last {
+                        Some(k) => format!("The last good checkpoint (step {k}) in {} is kept", run_dir.display()),
+                        None => format!("No checkpoint was written to {}", run_dir.display()),
+                    }
+                )),
+                other => other,
+            };
+            let loss = self.train_step(&batch).map_err(|e| fault(e, last_checkpoint))?;
             self.seconds = seconds0 + start.elapsed().as_secs_f64();
             losses.push(loss);
-            acc += loss;
-            acc_n += 1;
+            self.log_acc.0 += loss;
+            self.log_acc.1 += 1;
             if self.step % self.cfg.log_every == 0 || self.step == end {
-                let line = MetricsLine { step: self.step, loss: acc / acc_n as f64, lr, seconds: self.seconds };
+                let (sum, n) = self.log_acc;
+                let line = MetricsLine { step: self.step, loss: sum / n as f64, lr, seconds: self.seconds };
                 let text = serde_json::to_string(&line).expect("metrics serialise");
                 writeln!(metrics, "{text}").map_err(|e| ModelError::io(&metrics_path, e))?;
                 progress.update(self.step, line.loss, losses.len() as f64 / start.elapsed().as_secs_f64());
-                (acc, acc_n) = (0.0, 0);
+                self.log_acc = (0.0, 0);
             }
             if let Some(set) = eval_set.as_ref().filter(|_| self.step % self.cfg.eval_every == 0 || self.step == end) {
                 let ll = set.log_likelihood(&self.model)?;
@@ -306,13 +391,19 @@ impl Trainer {
                 writeln!(metrics, "{text}").map_err(|e| ModelError::io(&metrics_path, e))?;
             }
             let every = self.cfg.checkpoint_every;
-            if (every > 0 && self.step % every == 0) || self.step == end {
+            // Read once per iteration: a signal during the step or checkpoint waits for it.
+            interrupted = STOP.load(Ordering::SeqCst) != 0 && self.step < end;
+            if (every > 0 && self.step % every == 0) || self.step == end || interrupted {
                 metrics.flush().map_err(|e| ModelError::io(&metrics_path, e))?;
-                self.checkpoint(run_dir)?;
+                self.checkpoint_with(run_dir, self.log_acc.0, self.log_acc.1).map_err(|e| fault(e, last_checkpoint))?;
+                last_checkpoint = Some(self.step);
+            }
+            if interrupted {
+                break;
             }
         }
         progress.finish();
-        Ok(TrainSummary { step: self.step, losses, seconds: start.elapsed().as_secs_f64() })
+        Ok(TrainSummary { step: self.step, losses, seconds: start.elapsed().as_secs_f64(), interrupted })
     }
 }
 
@@ -406,36 +497,98 @@ impl EvalSet {
     }
 }
 
-/// Starts a new run in `run_dir` (created if needed; it must not already hold a
-/// checkpoint — use [`resume`]). Writes the effective configuration first.
+/// Starts a new run in `run_dir` (created if needed; it must not already hold a run — use
+/// [`resume`], or [`train_over`] to replace it), holding the folder's [`RunLock`] throughout.
+/// Writes the effective configuration first.
 pub fn train(cfg: TrainConfig, run_dir: &Path, opts: &TrainOptions) -> Result<TrainSummary> {
+    train_locked(cfg, &RunLock::acquire(run_dir)?, opts)
+}
+
+/// [`train`] in the folder of a lock the caller already holds.
+pub fn train_locked(cfg: TrainConfig, lock: &RunLock, opts: &TrainOptions) -> Result<TrainSummary> {
+    start_run(cfg, lock)?.run(lock.dir(), opts)
+}
+
+/// Everything [`train_locked`] does before the first iteration: checks the configuration,
+/// the folder (no run in it yet) and the data path, builds the model (loading pretrained
+/// weights), and only then writes the folder's config and an empty metrics log — so a run
+/// that cannot start leaves nothing behind.
+pub fn start_run(cfg: TrainConfig, lock: &RunLock) -> Result<Trainer> {
+    let run_dir = lock.dir();
     cfg.validate(Path::new("<config>"))?;
-    std::fs::create_dir_all(run_dir).map_err(|e| ModelError::io(run_dir, e))?;
-    let state = run_dir.join(crate::checkpoint::STATE_FILE);
-    if state.exists() {
+    if let Some(found) = existing_run_file(run_dir) {
         return Err(ModelError::Invalid(format!(
-            "{} already holds a checkpoint; use `--resume {}` to continue it or pick another --out",
+            "{} already holds a run ({} exists); continue it with `--resume {}`, replace it with --force, \
+             or pick another --out",
             run_dir.display(),
+            found.display(),
             run_dir.display()
         )));
     }
-    atomic_write(&run_dir.join(CONFIG_FILE), cfg.to_toml().as_bytes())?;
-    let metrics = run_dir.join(METRICS_FILE);
-    atomic_write(&metrics, b"")?;
-    let mut t = Trainer::new(cfg)?;
-    t.run(run_dir, opts)
+    for path in [&cfg.data, &cfg.synthetic_data].into_iter().flatten() {
+        if !path.exists() {
+            return Err(ModelError::Data(format!("{}: no such file or folder", path.display())));
+        }
+    }
+    let t = Trainer::new(cfg)?;
+    remove_leftovers(run_dir)?;
+    atomic_write(&run_dir.join(CONFIG_FILE), t.cfg.to_toml().as_bytes())?;
+    atomic_write(&run_dir.join(METRICS_FILE), b"")?;
+    Ok(t)
 }
 
-/// Continues the run in `run_dir` from its last checkpoint. Metrics lines written after
-/// that checkpoint (by an interrupted process) are dropped first.
+/// The first file of a run (config, metrics, checkpoint) present in `run_dir`, if any.
+pub fn existing_run_file(run_dir: &Path) -> Option<PathBuf> {
+    run_files(run_dir).into_iter().find(|p| p.exists())
+}
+
+/// Deletes the run in the lock's folder (its config, metrics and checkpoint files), for
+/// `--force`; other files in the folder stay.
+pub fn remove_run(lock: &RunLock) -> Result<()> {
+    for path in run_files(lock.dir()) {
+        match std::fs::remove_file(&path) {
+            Ok(()) => {}
+            Err(e) if e.kind() == std::io::ErrorKind::NotFound => {}
+            Err(e) => return Err(ModelError::io(&path, e)),
+        }
+    }
+    remove_leftovers(lock.dir())
+}
+
+/// [`train`], first deleting a run the folder holds ([`remove_run`]).
+pub fn train_over(cfg: TrainConfig, run_dir: &Path, opts: &TrainOptions) -> Result<TrainSummary> {
+    cfg.validate(Path::new("<config>"))?;
+    let lock = RunLock::acquire(run_dir)?;
+    remove_run(&lock)?;
+    train_locked(cfg, &lock, opts)
+}
+
+/// Continues the run in `run_dir` from its last checkpoint, holding the folder's
+/// [`RunLock`]. Metrics lines written after that checkpoint (by an interrupted process) are
+/// dropped first, so the log ends up as an uninterrupted run's.
 pub fn resume(run_dir: &Path, opts: &TrainOptions) -> Result<TrainSummary> {
-    let mut t = Trainer::from_run(run_dir)?;
+    resume_locked(&RunLock::acquire(run_dir)?, opts)
+}
+
+/// [`resume`] in the folder of a lock the caller already holds.
+pub fn resume_locked(lock: &RunLock, opts: &TrainOptions) -> Result<TrainSummary> {
+    reopen_run(lock)?.run(lock.dir(), opts)
+}
+
+/// Everything [`resume_locked`] does before the first iteration: restores the checkpoint
+/// (any damaged file is an error before anything is written), deletes leftovers of an
+/// interrupted process and the metrics lines past the checkpoint.
+pub fn reopen_run(lock: &RunLock) -> Result<Trainer> {
+    let run_dir = lock.dir();
+    let t = Trainer::from_run(run_dir)?;
+    remove_leftovers(run_dir)?;
     let metrics = run_dir.join(METRICS_FILE);
     if let Ok(text) = std::fs::read_to_string(&metrics) {
         let kept: String = text
             .lines()
             .filter(|l| {
-                // Training and evaluation lines alike, up to the checkpoint.
+                // Training and evaluation lines alike, up to the checkpoint; a line cut off by
+                // a kill does not parse and goes too.
                 serde_json::from_str::<serde_json::Value>(l)
                     .ok()
                     .and_then(|v| v.get("step").and_then(|s| s.as_u64()))
@@ -445,10 +598,10 @@ pub fn resume(run_dir: &Path, opts: &TrainOptions) -> Result<TrainSummary> {
             .collect();
         atomic_write(&metrics, kept.as_bytes())?;
     }
-    t.run(run_dir, opts)
+    Ok(t)
 }
 
 /// Where a run folder's files are.
 pub fn run_files(run_dir: &Path) -> [PathBuf; 5] {
-    [CONFIG_FILE, METRICS_FILE, WEIGHTS_FILE, OPTIMIZER_FILE, crate::checkpoint::STATE_FILE].map(|f| run_dir.join(f))
+    [CONFIG_FILE, METRICS_FILE, WEIGHTS_FILE, OPTIMIZER_FILE, STATE_FILE].map(|f| run_dir.join(f))
 }

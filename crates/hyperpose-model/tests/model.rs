@@ -176,3 +176,37 @@ fn hypernetwork_starts_near_the_uniform_loss() {
     let uniform = (q as f64).ln();
     assert!((loss - uniform).abs() < 1.5, "initial loss {loss}, uniform {uniform}");
 }
+
+#[test]
+fn prepared_image_gives_the_same_logits_as_the_plain_entry_points() {
+    // Hypernetwork (cached MLP), and IPDF (no MLP: the generic path).
+    for cfg in [
+        small(HeadConfig::Hyper { hidden: 24 }, EmbeddingConfig::default()),
+        small(HeadConfig::Ipdf { width: 16, layers: 2 }, EmbeddingConfig::default()),
+    ] {
+        let model = Model::new(&cfg, &Device::Cpu, 3).unwrap();
+        let grid = HopfGrid::new(2).unwrap();
+        let rot = grid.rotations_row_major_f32();
+        let x = images(2, 32, 4);
+        let f = model.features(&x).unwrap();
+        let one = f.narrow(0, 1, 1).unwrap();
+        let prepared = model.prepare(&one).unwrap();
+        assert_eq!(prepared.mlp().is_some(), matches!(cfg.head, HeadConfig::Hyper { .. }));
+        let slow = model.logits_at_generic(&one, &rot).unwrap().swap_remove(0);
+        let on_grid = model.prepared_logits_on_grid(&prepared, &grid, &rot).unwrap();
+        let queries = &rot[100..130];
+        let at = model.prepared_logits_at(&prepared, queries).unwrap();
+        assert_eq!(at, model.logits_at(&one, queries).unwrap().swap_remove(0));
+        for (i, (a, b)) in on_grid.iter().zip(&slow).enumerate() {
+            assert!((a - b).abs() < 1e-4 * (1.0 + b.abs()), "grid index {i}: {a} vs {b}");
+        }
+        for (k, a) in at.iter().enumerate() {
+            assert!((a - slow[100 + k]).abs() < 1e-4 * (1.0 + slow[100 + k].abs()));
+        }
+        let (lo, hi) = slow.iter().fold((f32::MAX, f32::MIN), |(l, h), &v| (l.min(v), h.max(v)));
+        assert!(hi - lo > 1e-4, "constant logits: the comparison would be vacuous");
+        // Bad input: two images, or rotations that are not the grid's.
+        assert!(model.prepare(&f).is_err());
+        assert!(model.prepared_logits_on_grid(&prepared, &grid, &rot[1..]).is_err());
+    }
+}

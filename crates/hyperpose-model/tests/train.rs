@@ -134,3 +134,163 @@ fn held_out_evaluation_joins_the_metrics_log_and_survives_resume() {
     let bad = TrainConfig { eval_grid_level: 9, ..tiny(1) };
     assert!(bad.validate(std::path::Path::new("x.toml")).unwrap_err().to_string().contains("eval_grid_level"));
 }
+
+fn metrics_without_time(dir: &std::path::Path) -> Vec<serde_json::Value> {
+    std::fs::read_to_string(dir.join("metrics.jsonl"))
+        .unwrap()
+        .lines()
+        .map(|l| {
+            let mut v: serde_json::Value = serde_json::from_str(l).unwrap();
+            v.as_object_mut().unwrap().remove("seconds");
+            v
+        })
+        .collect()
+}
+
+/// Same seed, data and configuration: bit-identical checkpoint files, in two runs on rayon
+/// pools of different sizes (the CPU kernels' reductions must not depend on the split).
+#[test]
+fn same_seed_gives_bit_identical_checkpoints_whatever_the_thread_count() {
+    let (a, b) = (tmp("det-1"), tmp("det-2"));
+    let cfg = TrainConfig { checkpoint_every: 2, log_every: 2, ..tiny(4) };
+    let pool = |n| rayon::ThreadPoolBuilder::new().num_threads(n).build().unwrap();
+    let sa = pool(1).install(|| train(cfg.clone(), &a, &TrainOptions::default())).unwrap();
+    let sb = pool(2).install(|| train(cfg.clone(), &b, &TrainOptions::default())).unwrap();
+    assert_eq!(sa.losses, sb.losses);
+    for f in [WEIGHTS_FILE, "optimizer.safetensors"] {
+        assert!(std::fs::read(a.join(f)).unwrap() == std::fs::read(b.join(f)).unwrap(), "{f} differs");
+    }
+    assert_eq!(metrics_without_time(&a), metrics_without_time(&b));
+    std::fs::remove_dir_all(a).unwrap();
+    std::fs::remove_dir_all(b).unwrap();
+}
+
+/// A checkpoint between two metrics lines: the resumed run's next line still averages every
+/// iteration since the previous line, so the log equals the uninterrupted run's.
+#[test]
+fn resume_between_metrics_lines_keeps_the_running_mean() {
+    let (a, c) = (tmp("mean-straight"), tmp("mean-resumed"));
+    let cfg = TrainConfig { batch_size: 2, queries: 16, checkpoint_every: 2, log_every: 3, ..tiny(6) };
+    let full = train(cfg.clone(), &a, &TrainOptions::default()).unwrap();
+    // Four iterations, checkpointing at 2 and 4 like the run above.
+    train(cfg.clone(), &c, &TrainOptions { stop_after: Some(4), ..TrainOptions::default() }).unwrap();
+    // stop_after closes a line at step 4, which an interrupted run would not have written:
+    // rebuild what an interruption right after the step-4 checkpoint leaves.
+    let lines: Vec<String> =
+        std::fs::read_to_string(c.join("metrics.jsonl")).unwrap().lines().map(String::from).collect();
+    assert_eq!(lines.len(), 2, "{lines:?}");
+    // Also a line past the checkpoint and one cut off by a kill: both must go.
+    std::fs::write(c.join("metrics.jsonl"), format!("{}\n{{\"step\":5,\"loss\":1.0}}\n{{\"step\":6,\"lo", lines[0]))
+        .unwrap();
+    let mut state = CheckpointState::read(&c).unwrap();
+    assert_eq!((state.step, state.log_loss_count), (4, 0));
+    state.log_loss_sum = full.losses[3];
+    state.log_loss_count = 1;
+    state.write(&c).unwrap();
+    resume(&c, &TrainOptions::default()).unwrap();
+    assert_eq!(metrics_without_time(&c), metrics_without_time(&a));
+    std::fs::remove_dir_all(a).unwrap();
+    std::fs::remove_dir_all(c).unwrap();
+}
+
+/// grad_clip bounds the global gradient norm: with a tiny bound the first Adam step moves
+/// the weights far less than without (Adam's ε makes its step shrink with the gradient).
+#[test]
+fn gradient_clipping_takes_effect() {
+    let batch = Loader::new(
+        DataSource::Synthetic { shapes: vec![Shape::Cube], seed: 1 },
+        LoaderConfig { batch_size: 2, image_size: 32, seed: 1, shuffle_buffer: 0, workers: 1, start_batch: 0 },
+    )
+    .unwrap()
+    .next()
+    .unwrap()
+    .unwrap();
+    let moved = |clip: Option<f64>| {
+        let cfg = TrainConfig { grad_clip: clip, warmup: 0, lr: 1e-3, ..tiny(10) };
+        let mut t = Trainer::new(cfg).unwrap();
+        let name =
+            t.model().params().iter().find(|(n, p)| p.trainable && n.ends_with("conv1.weight")).unwrap().0.clone();
+        let name = name.as_str();
+        let before: Vec<f32> =
+            t.model().params().get(name).unwrap().var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        t.train_step(&batch).unwrap();
+        let after: Vec<f32> =
+            t.model().params().get(name).unwrap().var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        before.iter().zip(&after).map(|(x, y)| (x - y).abs() as f64).fold(0.0, f64::max)
+    };
+    let (free, clipped, loose) = (moved(None), moved(Some(1e-9)), moved(Some(1e9)));
+    assert!(free > 1e-4, "an unclipped step moves the weights ({free})");
+    assert!(clipped < 0.1 * free, "clipped step {clipped} vs free {free}");
+    assert_eq!(loose, free, "a bound above the norm changes nothing");
+}
+
+/// Corrupt run folders: every file a resume or a load reads, damaged, is an error naming
+/// that file (never a panic).
+#[test]
+fn corrupt_checkpoint_files_are_errors_naming_the_file() {
+    let dir = tmp("corrupt");
+    train(TrainConfig { batch_size: 2, queries: 8, ..tiny(1) }, &dir, &TrainOptions::default()).unwrap();
+    let keep: Vec<(String, Vec<u8>)> = ["state.json", WEIGHTS_FILE, "optimizer.safetensors"]
+        .iter()
+        .map(|f| (f.to_string(), std::fs::read(dir.join(f)).unwrap()))
+        .collect();
+    let restore = || {
+        for (f, b) in &keep {
+            std::fs::write(dir.join(f), b).unwrap();
+        }
+    };
+    type Damage = Box<dyn Fn(&[u8]) -> Vec<u8>>;
+    let cases: Vec<(&str, Damage)> = vec![
+        ("state.json", Box::new(|b| b[..b.len() / 2].to_vec())),
+        ("state.json", Box::new(|_| b"{\"version\": 1, \"step\": \"three\"}".to_vec())),
+        ("state.json", Box::new(|b| String::from_utf8_lossy(b).replace("\"step\"", "\"stepp\"").into_bytes())),
+        (WEIGHTS_FILE, Box::new(|b| b[..b.len() / 2].to_vec())),
+        (WEIGHTS_FILE, Box::new(|b| b[..7].to_vec())),
+        (
+            WEIGHTS_FILE,
+            Box::new(|b| {
+                let mut b = b.to_vec();
+                b[8..40].fill(b'#'); // the JSON header
+                b
+            }),
+        ),
+        ("optimizer.safetensors", Box::new(|b| b[..b.len() - 1000].to_vec())),
+        ("optimizer.safetensors", Box::new(|_| Vec::new())),
+    ];
+    for (i, (file, damage)) in cases.iter().enumerate() {
+        restore();
+        let original = &keep.iter().find(|(f, _)| f == file).unwrap().1;
+        std::fs::write(dir.join(file), damage(original)).unwrap();
+        let e = resume(&dir, &TrainOptions::default()).unwrap_err().to_string();
+        assert!(e.contains(file), "case {i} ({file}): {e}");
+        if *file != "optimizer.safetensors" {
+            let e = Model::load(&dir).unwrap_err().to_string();
+            assert!(e.contains(file), "case {i} ({file}) load: {e}");
+        }
+        // Nothing was written: the metrics log is as the finished run left it.
+        assert_eq!(std::fs::read_to_string(dir.join("metrics.jsonl")).unwrap().lines().count(), 1, "case {i}");
+    }
+    std::fs::remove_file(dir.join(WEIGHTS_FILE)).unwrap();
+    let e = resume(&dir, &TrainOptions::default()).unwrap_err().to_string();
+    assert!(e.contains(WEIGHTS_FILE), "{e}");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// A diverging run (a learning rate that overflows the weights) stops with an error naming
+/// the step, and the checkpoint it leaves is the step before, with finite weights.
+#[test]
+fn divergence_stops_before_a_non_finite_update() {
+    let dir = tmp("diverge");
+    let cfg = TrainConfig { lr: 1e30, warmup: 0, checkpoint_every: 1, batch_size: 2, queries: 8, ..tiny(20) };
+    let e = train(cfg, &dir, &TrainOptions::default()).unwrap_err().to_string();
+    let step: u64 =
+        e.split("at step ").nth(1).unwrap().split(|c: char| !c.is_ascii_digit()).next().unwrap().parse().unwrap();
+    assert!(e.contains(&format!("last good checkpoint (step {})", step - 1)), "{e}");
+    assert_eq!(CheckpointState::read(&dir).unwrap().step, step - 1);
+    let (model, _) = Model::load(&dir).unwrap();
+    for (name, p) in model.params().iter() {
+        let v: Vec<f32> = p.var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        assert!(v.iter().all(|x| x.is_finite()), "{name}");
+    }
+    std::fs::remove_dir_all(dir).unwrap();
+}

@@ -14,6 +14,10 @@ use candle_core::{DType, Device, Tensor};
 
 use crate::config::Kernels;
 
+pub mod bn;
+pub mod conv;
+pub mod maxpool;
+pub mod mlp;
 pub mod profile;
 
 /// Whether the fused CPU kernels apply to `t` under `kernels`.

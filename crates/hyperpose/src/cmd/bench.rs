@@ -1,7 +1,8 @@
-//! `hyperpose bench`: timings of a training step and of a grid density, as one JSON line.
+//! `hyperpose bench`: timings of a training step and of a grid density, as one JSON line;
+//! `bench quality` runs the SYMSOL-lite benchmark ([`super::quality`]).
 
-use hyperpose_model::bench::{density, median, train_step, TrainStepBench};
-use hyperpose_model::{BackboneKind, HeadConfig};
+use hyperpose_model::bench::{density, median, train_step_kernels, train_step_profile, TrainStepBench};
+use hyperpose_model::{BackboneKind, HeadConfig, Kernels};
 
 /// Time a training step or a grid density; prints `{"median_s": …, …}`.
 #[derive(clap::Args, Debug)]
@@ -37,6 +38,12 @@ pub enum What {
         /// Device: cpu or cuda.
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// Layer implementation: fused (HyperPose's CPU kernels) or candle (reference).
+        #[arg(long, default_value = "fused")]
+        kernels: String,
+        /// Also print one JSON line per profiled region (ops and coarse phases) per step.
+        #[arg(long)]
+        profile: bool,
     },
     /// Log density of one image over a Hopf grid (default level 5: 2.36 M rotations).
     Density {
@@ -50,12 +57,16 @@ pub enum What {
         #[arg(long, default_value = "cpu")]
         device: String,
     },
+    /// The SYMSOL-lite benchmark (docs/results.md): HyperPosePDF against IPDF at an equal
+    /// wall-clock budget; JSON, a Markdown table and side-by-side plots.
+    Quality(super::quality::Args),
 }
 
 /// Runs the command.
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (times, extra) = match args.what {
-        What::TrainStep { backbone, size, batch, queries, head, runs, device } => {
+        What::Quality(a) => return super::quality::run(a),
+        What::TrainStep { backbone, size, batch, queries, head, runs, device, kernels, profile } => {
             let backbone = BackboneKind::parse(&backbone)
                 .ok_or_else(|| anyhow::anyhow!("--backbone {backbone}: expected resnet18/34/50/101"))?;
             let head_cfg = match head.as_str() {
@@ -63,10 +74,24 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 "ipdf" => HeadConfig::Ipdf { width: 256, layers: 4 },
                 other => anyhow::bail!("--head {other}: expected hyper or ipdf"),
             };
-            let t = train_step(&TrainStepBench { backbone, size, batch, queries, head: head_cfg, runs, device })?;
+            let kernels_cfg = match kernels.as_str() {
+                "fused" => Kernels::Fused,
+                "candle" => Kernels::Candle,
+                other => anyhow::bail!("--kernels {other}: expected fused or candle"),
+            };
+            let b = TrainStepBench { backbone, size, batch, queries, head: head_cfg, runs, device };
+            let t = if profile {
+                let (t, lines) = train_step_profile(&b, kernels_cfg)?;
+                for l in lines {
+                    println!("{}", serde_json::to_string(&l)?);
+                }
+                t
+            } else {
+                train_step_kernels(&b, kernels_cfg)?
+            };
             (
                 t,
-                serde_json::json!({"bench": "train-step", "backbone": format!("{backbone:?}").to_lowercase(), "size": size, "batch": batch, "queries": queries, "head": head}),
+                serde_json::json!({"bench": "train-step", "backbone": format!("{backbone:?}").to_lowercase(), "size": size, "batch": batch, "queries": queries, "head": head, "kernels": kernels, "profile": profile}),
             )
         }
         What::Density { level, runs, device } => {

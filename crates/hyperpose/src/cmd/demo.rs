@@ -6,8 +6,8 @@
 use anyhow::{bail, Context, Result};
 use hyperpose_data::loader::{open_examples, DataSource};
 use hyperpose_data::{Shape, Split};
-use hyperpose_model::bench::{median, TrainStepBench};
-use hyperpose_model::train::{train, TrainOptions};
+use hyperpose_model::budget::{plan, train_within};
+use hyperpose_model::train::TrainOptions;
 use hyperpose_model::TrainConfig;
 use so3_grid::HopfGrid;
 use std::fmt::Write as _;
@@ -94,16 +94,16 @@ pub fn run(args: Args) -> Result<()> {
         Some(_) => bail!("--iterations must be at least 1"),
         None => {
             say("[2/5] timing a training step to plan the schedule".into());
-            let step = time_step(&cfg)?;
-            let n = ((args.minutes * 60.0 / step).floor() as u64).max(10);
-            (n, Some(step))
+            let p = plan(&cfg, args.minutes * 60.0, 3).context("timing a training step")?;
+            (p.iterations, Some(p.seconds_per_step))
         }
     };
     cfg.iterations = iterations;
     cfg.checkpoint_every = (iterations / 4).max(1);
     cfg.log_every = (iterations / 200).clamp(1, 10);
-    // Five held-out evaluations along the way put the log likelihood on the curves.
-    cfg.eval_every = (iterations / 5).max(1);
+    // Held-out evaluations along the way put the log likelihood on the curves; at the
+    // checkpoints, where the budget is checked anyway (each chunk ends with one).
+    cfg.eval_every = cfg.checkpoint_every;
     say(format!(
         "[2/5] training {iterations} iterations{} (ResNet-18, {}², batch {}, {} queries, HyperPosePDF head)",
         planned_step
@@ -114,8 +114,21 @@ pub fn run(args: Args) -> Result<()> {
         cfg.queries
     ));
     super::train::record_invocation(&args.out)?;
-    let summary = train(cfg.clone(), &args.out, &TrainOptions { progress: !args.quiet, stop_after: None })
-        .with_context(|| format!("training into {}", args.out.display()))?;
+    // A planned run also stops at the budget if the machine is slower than the probe said.
+    let budget = planned_step.map(|_| args.minutes * 60.0);
+    let summary = train_within(
+        cfg.clone(),
+        &args.out,
+        budget,
+        &TrainOptions { progress: !args.quiet, ..TrainOptions::default() },
+    )
+    .with_context(|| format!("training into {}", args.out.display()))?;
+    if summary.stopped_at_budget {
+        say(format!(
+            "[2/5] the budget ran out after {} of {} planned iterations (the machine was slower than the probe)",
+            summary.steps, summary.planned
+        ));
+    }
     let final_loss = summary.losses.iter().rev().take(20).sum::<f64>() / summary.losses.len().clamp(1, 20) as f64;
 
     // 3. Evaluate on the held-out renders.
@@ -143,7 +156,7 @@ pub fn run(args: Args) -> Result<()> {
 
     // 4. Pictures: one distribution per shape, and the training curves.
     say("[4/5] drawing distributions and training curves".into());
-    let plots = draw_distributions(&args.out, &data, args.grid_level)?;
+    let plots = draw_distributions(&args.out, &data, args.grid_level, &Shape::SYMSOL1, &args.out.join("plots"))?;
     super::plot::run(super::plot::Args {
         command: super::plot::PlotCommand::Curves(super::plot::CurvesArgs {
             run_dir: args.out.clone(),
@@ -156,7 +169,7 @@ pub fn run(args: Args) -> Result<()> {
     // 5. The report.
     let report = args.out.join("report.md");
     let text = report_markdown(&ReportInputs {
-        iterations: summary.step,
+        iterations: summary.steps,
         train_seconds: summary.seconds,
         final_loss,
         cfg: &cfg,
@@ -207,35 +220,29 @@ fn prepare_out(out: &Path, force: bool) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))
 }
 
-/// Median seconds of a few training steps of `cfg`'s architecture.
-fn time_step(cfg: &TrainConfig) -> Result<f64> {
-    let bench = TrainStepBench {
-        backbone: cfg.model.backbone,
-        size: cfg.image_size,
-        batch: cfg.batch_size,
-        queries: cfg.queries,
-        head: cfg.model.head.clone(),
-        runs: 3,
-        device: cfg.device.clone(),
-    };
-    let times = hyperpose_model::bench::train_step(&bench).context("timing a training step")?;
-    Ok(median(&times))
-}
-
 /// One plotted test image.
-struct PlotFile {
-    shape: &'static str,
-    path: PathBuf,
+pub(crate) struct PlotFile {
+    /// Shape name.
+    pub shape: &'static str,
+    /// The PNG written.
+    pub path: PathBuf,
 }
 
-/// Draws the first test image of every shape with its density and annotations.
-fn draw_distributions(out: &Path, data: &Path, level: u32) -> Result<Vec<PlotFile>> {
-    let dir = out.join("plots");
-    std::fs::create_dir_all(&dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let (model, cfg) = load_checkpoint(out)?;
+/// Draws the first test image of every shape in `shapes` (in the order the data holds them)
+/// with `run`'s density and the annotations, into `dir/{shape}.png`. The same data folder
+/// gives the same images for every run, so plots of two models compare image by image.
+pub(crate) fn draw_distributions(
+    run: &Path,
+    data: &Path,
+    level: u32,
+    shapes: &[Shape],
+    dir: &Path,
+) -> Result<Vec<PlotFile>> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let (model, cfg) = load_checkpoint(run)?;
     let grid = HopfGrid::new(level)?;
     let rotations = grid.rotations_row_major_f32();
-    let source = DataSource::Symsol { path: data.to_path_buf(), split: Split::Test, shapes: Shape::SYMSOL1.to_vec() };
+    let source = DataSource::Symsol { path: data.to_path_buf(), split: Split::Test, shapes: shapes.to_vec() };
     let mut done = Vec::new();
     let mut files = Vec::new();
     for example in open_examples(&source)? {
@@ -250,10 +257,12 @@ fn draw_distributions(out: &Path, data: &Path, level: u32) -> Result<Vec<PlotFil
         let path = dir.join(format!("{}.png", example.shape.name()));
         super::plot::save_density_plot(&path, &grid, logits, &example.equivalent, Some(&example.image))?;
         files.push(PlotFile { shape: example.shape.name(), path });
-        if done.len() == Shape::SYMSOL1.len() {
+        if done.len() == shapes.len() {
             break;
         }
     }
+    // Data order, not argument order, decided the loop; report in the order asked for.
+    files.sort_by_key(|f| shapes.iter().position(|s| s.name() == f.shape));
     Ok(files)
 }
 

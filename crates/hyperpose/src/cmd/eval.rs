@@ -10,6 +10,7 @@ use hyperpose_data::{open_examples, DataSource, Example, Shape};
 use hyperpose_metrics::{
     AnnotationSet, DensityModel, EvalOptions, GridEvaluator, LikelihoodMode, RefineOptions, Report, ReportBuilder,
 };
+use hyperpose_model::density::PreparedImage;
 use hyperpose_model::{Model, ModelError, TrainConfig};
 use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
 use serde::Serialize;
@@ -115,19 +116,33 @@ struct EvalOutput<'a> {
     seconds: f64,
 }
 
-/// The candle model as a [`DensityModel`] whose input is one image's feature vector.
+/// The candle model as a [`DensityModel`] whose input is one prepared image (its feature
+/// vector and generated MLP, see [`CandleDensity::prepare`]).
 pub struct CandleDensity<'a>(pub &'a Model);
 
+impl CandleDensity<'_> {
+    /// Prepares one image's features `[1, F]` for the many queries of an evaluation (the
+    /// hypernetwork's MLP is generated once, not per call).
+    pub fn prepare(&self, features: &Tensor) -> Result<PreparedImage> {
+        Ok(self.0.prepare(features)?)
+    }
+}
+
 impl DensityModel for CandleDensity<'_> {
-    type Input = Tensor;
+    type Input = PreparedImage;
     type Error = ModelError;
 
-    fn logits(&self, features: &Tensor, rotations: &[[f32; 9]]) -> Result<Vec<f32>, ModelError> {
-        self.0
-            .logits_at(features, rotations)?
-            .into_iter()
-            .next()
-            .ok_or_else(|| ModelError::Invalid("no image in the feature batch".into()))
+    fn logits(&self, image: &PreparedImage, rotations: &[[f32; 9]]) -> Result<Vec<f32>, ModelError> {
+        self.0.prepared_logits_at(image, rotations)
+    }
+
+    fn grid_logits(
+        &self,
+        image: &PreparedImage,
+        grid: &HopfGrid,
+        rotations: &[[f32; 9]],
+    ) -> Result<Vec<f32>, ModelError> {
+        self.0.prepared_logits_on_grid(image, grid, rotations)
     }
 }
 
@@ -259,14 +274,15 @@ pub fn run(args: Args) -> Result<()> {
         }
         let ex = example.with_context(|| format!("cannot read example {i}"))?;
         let what = || format!("example {i} ({})", ex.shape.name());
-        let features = image_features(&model, &ex.image, size).with_context(what)?;
+        let features = density.prepare(&image_features(&model, &ex.image, size).with_context(what)?)?;
         let annotations = AnnotationSet::new(ex.equivalent.clone()).map_err(anyhow::Error::from).with_context(what)?;
-        let m = evaluator.evaluate(&density, &features, &annotations).map_err(|e| anyhow!("{e}")).with_context(what)?;
+        let (m, grid_density) = evaluator
+            .evaluate_with_density(&density, &features, &annotations)
+            .map_err(|e| anyhow!("{e}"))
+            .with_context(what)?;
         builder.add(ex.shape.name(), m);
         if let Some((dir, n)) = &plots {
             if i < *n {
-                let grid_density =
-                    evaluator.density(&density, &features).map_err(|e| anyhow!("{e}")).with_context(what)?;
                 let path = dir.join(format!("{i:04}-{}.png", ex.shape.name()));
                 super::plot::save_density_plot(
                     &path,
@@ -276,6 +292,11 @@ pub fn run(args: Args) -> Result<()> {
                     Some(&ex.image),
                 )?;
             }
+        }
+        // The total is an estimate (shapes assumed equally frequent): never show a count past it.
+        let total = total.map(|n| n.max(i + 1));
+        if let Some(n) = total.filter(|&n| n as u64 > bar.length().unwrap_or(u64::MAX)) {
+            bar.set_length(n as u64);
         }
         bar.inc(1);
         if plain && (i + 1) % plain_every == 0 {

@@ -7,5 +7,6 @@ pub mod eval;
 pub mod grid;
 pub mod plot;
 pub mod predict;
+pub mod quality;
 pub mod render;
 pub mod train;

@@ -114,7 +114,7 @@ pub fn run(args: Args) -> Result<()> {
     let count_opts = ModeCountOptions { min_separation: args.min_separation_deg.to_radians(), ..Default::default() };
     for (path, image) in args.images.iter().zip(&images) {
         let what = || format!("image {}", path.display());
-        let features = image_features(&model, image, cfg.image_size).with_context(what)?;
+        let features = density_model.prepare(&image_features(&model, image, cfg.image_size).with_context(what)?)?;
         let density = evaluator.density(&density_model, &features).map_err(|e| anyhow!("{e}")).with_context(what)?;
         let mode = evaluator.estimate(&density_model, &features, &density).map_err(|e| anyhow!("{e}"))?;
         let mode_logit = density_model.logits(&features, &[to_row_major_f32(&mode)])?[0];

@@ -2,8 +2,11 @@
 
 use std::path::PathBuf;
 
+use std::sync::atomic::Ordering;
+
 use anyhow::{bail, Context};
-use hyperpose_model::train::{resume, train, TrainOptions};
+use hyperpose_model::checkpoint::RunLock;
+use hyperpose_model::train::{existing_run_file, remove_run, reopen_run, start_run, stop_request, TrainOptions};
 use hyperpose_model::{BackboneKind, DataFormat, HeadConfig, TrainConfig};
 
 /// Train a model: `--config FILE --data PATH --out RUN_DIR`, or `--resume RUN_DIR`.
@@ -62,6 +65,24 @@ pub struct Args {
     /// No progress bar or progress lines.
     #[arg(long)]
     pub quiet: bool,
+    /// Replace a run that --out already holds (its config, metrics and checkpoint are deleted).
+    #[arg(long, conflicts_with = "resume")]
+    pub force: bool,
+}
+
+/// SIGINT and SIGTERM ask training to stop after the current iteration (with a checkpoint);
+/// a second one exits at once, as an impatient user expects.
+fn stop_on_signals() -> anyhow::Result<()> {
+    use signal_hook::consts::{SIGINT, SIGTERM};
+    let seen = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let stop = stop_request();
+    for sig in [SIGINT, SIGTERM] {
+        // Registration order is the order the actions run in: exit if one came before.
+        signal_hook::flag::register_conditional_shutdown(sig, 128 + sig, std::sync::Arc::clone(&seen))?;
+        signal_hook::flag::register(sig, std::sync::Arc::clone(&seen))?;
+        signal_hook::flag::register_usize(sig, std::sync::Arc::clone(&stop), sig as usize)?;
+    }
+    Ok(())
 }
 
 fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
@@ -120,20 +141,31 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
 pub fn run(args: Args) -> anyhow::Result<()> {
     hyperpose_model::alloc::tune_allocator();
     let opts = TrainOptions { progress: !args.quiet, stop_after: None };
-    let summary = if let Some(dir) = &args.resume {
+    let (summary, dir) = if let Some(dir) = &args.resume {
         if args.config.is_some() || args.data.is_some() {
             bail!("--resume uses the run's saved configuration; drop --config/--data");
         }
+        let state_path = dir.join(hyperpose_model::checkpoint::STATE_FILE);
+        if !state_path.is_file() {
+            bail!("{} holds no checkpoint ({} is missing): nothing to resume", dir.display(), state_path.display());
+        }
+        // Held before anything in the folder is touched.
+        let lock = RunLock::acquire(dir)?;
+        read_run_info(dir)?;
+        // The whole checkpoint loads before anything is rewritten.
+        let mut trainer = reopen_run(&lock)?;
         if let Some(it) = args.iterations {
             // Extending a finished run: rewrite the saved config's iteration count.
+            trainer.set_iterations(it)?;
             let mut state = hyperpose_model::checkpoint::CheckpointState::read(dir)?;
             state.config.iterations = it;
             state.write(dir)?;
             let cfg_path = dir.join(hyperpose_model::checkpoint::CONFIG_FILE);
             hyperpose_model::checkpoint::atomic_write(&cfg_path, state.config.to_toml().as_bytes())?;
         }
+        stop_on_signals()?;
         record_invocation(dir)?;
-        resume(dir, &opts)?
+        (trainer.run(dir, &opts)?, dir)
     } else {
         let Some(out) = &args.out else { bail!("give --out RUN_DIR for a new run, or --resume RUN_DIR") };
         let mut cfg = match &args.config {
@@ -142,16 +174,35 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         };
         apply_flags(&mut cfg, &args)?;
         cfg.validate(std::path::Path::new("<command-line flags>"))?;
-        if out.join(hyperpose_model::checkpoint::STATE_FILE).exists() {
-            bail!(
-                "{} already holds a run: continue it with --resume {}, or pick another --out",
+        let lock = RunLock::acquire(out)?;
+        read_run_info(out)?;
+        match existing_run_file(out) {
+            Some(_) if args.force => remove_run(&lock)?,
+            Some(found) => bail!(
+                "{} already holds a run ({} exists): continue it with --resume {}, replace it with --force, \
+                 or pick another --out",
                 out.display(),
+                found.display(),
                 out.display()
-            );
+            ),
+            None => {}
         }
+        let mut trainer = start_run(cfg, &lock)?;
+        stop_on_signals()?;
         record_invocation(out)?;
-        train(cfg, out, &opts)?
+        (trainer.run(out, &opts)?, out)
     };
+    if summary.interrupted {
+        let sig = stop_request().load(Ordering::SeqCst) as i32;
+        eprintln!(
+            "interrupted: stopped at step {} with a checkpoint in {}; continue with `hyperpose train --resume {}`",
+            summary.step,
+            dir.display(),
+            dir.display()
+        );
+        // The shell's convention for "ended by signal N", so scripts see an unfinished run.
+        std::process::exit(128 + sig);
+    }
     let last = summary.losses.last().copied().unwrap_or(f64::NAN);
     eprintln!("done: {} iterations, last loss {last:.4}, {:.1} s", summary.step, summary.seconds);
     Ok(())
@@ -161,17 +212,23 @@ pub fn run(args: Args) -> anyhow::Result<()> {
 /// command lines, when.
 pub const RUN_INFO_FILE: &str = "run.json";
 
-/// Appends this process's command line, the HyperPose and candle versions and the time to
-/// `RUN_DIR/run.json` (created with the folder), atomically.
-pub fn record_invocation(run_dir: &std::path::Path) -> anyhow::Result<()> {
-    use anyhow::Context;
-    std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
+/// The folder's `run.json` (an empty record when there is none); an error naming it when it
+/// does not parse, so that a command can fail before it changes anything.
+fn read_run_info(run_dir: &std::path::Path) -> anyhow::Result<serde_json::Value> {
     let path = run_dir.join(RUN_INFO_FILE);
-    let mut info = match std::fs::read(&path) {
+    Ok(match std::fs::read(&path) {
         Ok(bytes) => serde_json::from_slice::<serde_json::Value>(&bytes)
             .with_context(|| format!("{} is not valid JSON: move it away or fix it", path.display()))?,
         Err(_) => serde_json::json!({ "invocations": [] }),
-    };
+    })
+}
+
+/// Appends this process's command line, the HyperPose and candle versions and the time to
+/// `RUN_DIR/run.json` (created with the folder), atomically.
+pub fn record_invocation(run_dir: &std::path::Path) -> anyhow::Result<()> {
+    std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
+    let path = run_dir.join(RUN_INFO_FILE);
+    let mut info = read_run_info(run_dir)?;
     let unix = std::time::SystemTime::now().duration_since(std::time::UNIX_EPOCH).map(|d| d.as_secs()).unwrap_or(0);
     let entry = serde_json::json!({
         "command_line": std::env::args().collect::<Vec<_>>(),

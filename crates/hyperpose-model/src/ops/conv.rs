@@ -1,0 +1,408 @@
+//! 2-D convolution (NCHW input, OIHW weight, square kernel, no bias, no dilation or groups)
+//! by im2col + `gemm`, with a hand-written backward pass.
+//!
+//! The batch is folded into the gemm's N dimension: the column matrix is
+//! `[Cin·K·K, B·Ho·Wo]`, so that layer4 of a ResNet at 64² input (2×2 outputs per image) is
+//! still one well-shaped gemm, and the weight gradient `grad·colᵀ` is summed over the batch by
+//! the gemm itself (no per-thread partial gradients to reduce). The price is one transpose of
+//! the output (forward) and of the output gradient (backward) between `[B, Cout, P]` and
+//! `[Cout, B·P]`, which is memory-bound and small next to the gemms. The gemms run on rayon's
+//! threads; im2col and col2im are parallel over rows and image planes.
+//!
+//! The backward pass recomputes the column matrix from the input instead of keeping it
+//! (it costs one pass over memory; keeping it would hold ~10 MB per convolution for a
+//! whole step) and computes only the gradients whose argument is tracked
+//! ([`Tensor::track_op`]): the stem's image input gets none.
+
+use candle_core::{CpuStorage, CustomOp2, DType, Device, Error, Layout, Result, Shape, Storage, Tensor, WithDType};
+use std::mem::MaybeUninit;
+use std::sync::Mutex;
+
+use candle_core::backend::BackendStorage;
+use rayon::prelude::*;
+
+use crate::ops::profile;
+
+/// The elements of a contiguous tensor stored in `s` with layout `l`.
+pub(crate) fn cpu_slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [T]> {
+    let (a, b) = l
+        .contiguous_offsets()
+        .ok_or_else(|| Error::Msg(format!("{op}: the input of shape {:?} must be contiguous", l.shape().dims())))?;
+    Ok(&T::cpu_storage_as_slice(s)?[a..b])
+}
+
+/// Runs `f` on the elements of `t` (made contiguous first), which must be a CPU tensor of `T`.
+pub(crate) fn with_slice<T: WithDType, R>(t: &Tensor, op: &str, f: impl FnOnce(&[T]) -> Result<R>) -> Result<R> {
+    let t = t.contiguous()?;
+    let (st, l) = t.storage_and_layout();
+    match &*st {
+        Storage::Cpu(s) => f(cpu_slice::<T>(s, l, op)?),
+        _ => Err(Error::Msg(format!("{op}: the fused kernel runs on the CPU only"))),
+    }
+}
+
+/// A CPU tensor of `dims` holding `v`.
+pub(crate) fn from_vec<T: WithDType>(v: Vec<T>, dims: &[usize]) -> Result<Tensor> {
+    Tensor::from_vec(v, dims, &Device::Cpu)
+}
+
+/// A vector of `n` elements built in parallel chunks of `chunk` elements by `f(index, chunk)`,
+/// which must write every element of its chunk (the buffer is not zeroed first: zeroing
+/// costs a pass over memory that these kernels would then overwrite).
+pub(crate) fn build_par<T: WithDType>(
+    n: usize,
+    chunk: usize,
+    f: impl Fn(usize, &mut [MaybeUninit<T>]) + Sync + Send,
+) -> Vec<T> {
+    let mut v = Vec::with_capacity(n);
+    v.spare_capacity_mut()[..n].par_chunks_mut(chunk.max(1)).enumerate().for_each(|(i, c)| f(i, c));
+    // SAFETY: `f` wrote every element of every chunk, and the chunks cover 0..n.
+    unsafe { v.set_len(n) };
+    v
+}
+
+/// `n` elements written by `f(ptr)` (a gemm that overwrites all of them) before they are read.
+///
+/// # Safety
+/// `f` must write all `n` elements behind the pointer.
+pub(crate) unsafe fn build_with<T: WithDType>(n: usize, f: impl FnOnce(*mut T)) -> Vec<T> {
+    let mut v: Vec<T> = Vec::with_capacity(n);
+    f(v.as_mut_ptr());
+    v.set_len(n);
+    v
+}
+
+/// Zero of `T`.
+#[inline]
+pub(crate) fn zero<T: WithDType>() -> T {
+    T::from_f64(0.0)
+}
+
+/// `dst [m×n] = (read_dst ? dst : 0) + lhs [m×k] · rhs [k×n]`, every matrix given by a
+/// pointer, a row stride and a column stride (in elements).
+///
+/// # Safety
+/// Each pointer must cover its matrix at the given strides, and `dst` must not alias `lhs`
+/// or `rhs`.
+#[allow(clippy::too_many_arguments)]
+pub(crate) unsafe fn gemm_strided<T: WithDType>(
+    m: usize,
+    n: usize,
+    k: usize,
+    dst: *mut T,
+    dst_rs: usize,
+    dst_cs: usize,
+    read_dst: bool,
+    lhs: *const T,
+    lhs_rs: usize,
+    lhs_cs: usize,
+    rhs: *const T,
+    rhs_rs: usize,
+    rhs_cs: usize,
+) {
+    let _p = profile::scope("conv.gemm");
+    let threads = rayon::current_num_threads();
+    let par =
+        if threads > 1 && m * n * k > 1 << 16 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
+    gemm::gemm(
+        m,
+        n,
+        k,
+        dst,
+        dst_cs as isize,
+        dst_rs as isize,
+        read_dst,
+        lhs,
+        lhs_cs as isize,
+        lhs_rs as isize,
+        rhs,
+        rhs_cs as isize,
+        rhs_rs as isize,
+        T::from_f64(1.0),
+        T::from_f64(1.0),
+        false,
+        false,
+        false,
+        par,
+    );
+}
+
+/// Sizes of one convolution.
+#[derive(Debug, Clone, Copy)]
+struct Geom {
+    b: usize,
+    cin: usize,
+    h: usize,
+    w: usize,
+    cout: usize,
+    k: usize,
+    s: usize,
+    p: usize,
+    ho: usize,
+    wo: usize,
+}
+
+impl Geom {
+    fn new(x: &[usize], w: &[usize], stride: usize, padding: usize) -> Result<Self> {
+        let (&[b, cin, h, wi], &[cout, wcin, kh, kw]) = (x, w) else {
+            return Err(Error::Msg(format!("conv2d: expected a 4-D input and weight, got {x:?} and {w:?}")));
+        };
+        if wcin != cin || kh != kw || kh == 0 || stride == 0 {
+            return Err(Error::Msg(format!(
+                "conv2d: input {x:?} and weight {w:?} (stride {stride}) do not fit: needs equal channels, a square kernel and stride ≥ 1"
+            )));
+        }
+        if h + 2 * padding < kh || wi + 2 * padding < kw {
+            return Err(Error::Msg(format!(
+                "conv2d: input {x:?} with padding {padding} is smaller than the kernel {kh}"
+            )));
+        }
+        let ho = (h + 2 * padding - kh) / stride + 1;
+        let wo = (wi + 2 * padding - kw) / stride + 1;
+        Ok(Geom { b, cin, h, w: wi, cout, k: kh, s: stride, p: padding, ho, wo })
+    }
+
+    /// Output pixels per image.
+    fn pix(&self) -> usize {
+        self.ho * self.wo
+    }
+
+    /// Rows of the column matrix.
+    fn rows(&self) -> usize {
+        self.cin * self.k * self.k
+    }
+
+    /// Columns of the column matrix.
+    fn cols(&self) -> usize {
+        self.b * self.pix()
+    }
+
+    /// The output columns `ox` whose input column `ox·s + kx − p` lies inside the image.
+    fn ox_range(&self, kx: usize) -> (usize, usize) {
+        let lo = if self.p > kx { (self.p - kx).div_ceil(self.s) } else { 0 };
+        let hi = if self.w + self.p > kx { (self.w + self.p - kx).div_ceil(self.s).min(self.wo) } else { 0 };
+        (lo, hi.max(lo))
+    }
+
+    /// The input row of output row `oy` under kernel row `ky`, if inside the image.
+    fn iy(&self, oy: usize, ky: usize) -> Option<usize> {
+        (oy * self.s + ky).checked_sub(self.p).filter(|&iy| iy < self.h)
+    }
+
+    /// Whether the column matrix of one image is the image itself.
+    fn is_pointwise(&self) -> bool {
+        self.k == 1 && self.s == 1 && self.p == 0
+    }
+}
+
+/// The column matrix `[Cin·K·K, B·Ho·Wo]` of `x [B, Cin, H, W]`.
+fn im2col<T: WithDType>(x: &[T], g: &Geom) -> Vec<T> {
+    let _p = profile::scope("conv.im2col");
+    let (cols, pix, kk) = (g.cols(), g.pix(), g.k * g.k);
+    build_par(g.rows() * cols, cols, |r, row| {
+        let (ci, ky, kx) = (r / kk, (r % kk) / g.k, r % g.k);
+        let (lo, hi) = g.ox_range(kx);
+        let z = MaybeUninit::new(zero::<T>());
+        for b in 0..g.b {
+            let plane = &x[(b * g.cin + ci) * g.h * g.w..][..g.h * g.w];
+            for oy in 0..g.ho {
+                let dst = &mut row[b * pix + oy * g.wo..][..g.wo];
+                let Some(iy) = g.iy(oy, ky).filter(|_| hi > lo) else {
+                    dst.fill(z);
+                    continue;
+                };
+                let src = &plane[iy * g.w..][..g.w];
+                dst[..lo].fill(z);
+                dst[hi..].fill(z);
+                if g.s == 1 {
+                    let off = lo + kx - g.p;
+                    for (d, &v) in dst[lo..hi].iter_mut().zip(&src[off..off + hi - lo]) {
+                        d.write(v);
+                    }
+                } else {
+                    for ox in lo..hi {
+                        dst[ox].write(src[ox * g.s + kx - g.p]);
+                    }
+                }
+            }
+        }
+    })
+}
+
+/// `dx [B, Cin, H, W]` from the column-matrix gradient `dcol [Cin·K·K, B·Ho·Wo]` (the adjoint
+/// of [`im2col`]), parallel over image planes so that no two threads write one element.
+fn col2im<T: WithDType>(dcol: &[T], g: &Geom) -> Vec<T> {
+    let _p = profile::scope("conv.col2im");
+    let (cols, pix, hw) = (g.cols(), g.pix(), g.h * g.w);
+    let mut dx = vec![zero::<T>(); g.b * g.cin * hw];
+    dx.par_chunks_mut(hw).enumerate().for_each(|(i, plane)| {
+        let (b, ci) = (i / g.cin, i % g.cin);
+        for ky in 0..g.k {
+            for kx in 0..g.k {
+                let r = (ci * g.k + ky) * g.k + kx;
+                let row = &dcol[r * cols + b * pix..][..pix];
+                let (lo, hi) = g.ox_range(kx);
+                for oy in 0..g.ho {
+                    let Some(iy) = g.iy(oy, ky) else { continue };
+                    let dst = &mut plane[iy * g.w..][..g.w];
+                    let src = &row[oy * g.wo..][..g.wo];
+                    if hi == lo {
+                        continue;
+                    }
+                    if g.s == 1 {
+                        let off = lo + kx - g.p;
+                        for (d, &v) in dst[off..off + hi - lo].iter_mut().zip(&src[lo..hi]) {
+                            *d += v;
+                        }
+                    } else {
+                        for ox in lo..hi {
+                            dst[ox * g.s + kx - g.p] += src[ox];
+                        }
+                    }
+                }
+            }
+        }
+    });
+    dx
+}
+
+/// `[B, C, P]` → `[C, B·P]` (or back with `inverse`).
+fn transpose_bc<T: WithDType>(src: &[T], b: usize, c: usize, pix: usize, inverse: bool) -> Vec<T> {
+    let _p = profile::scope("conv.transpose");
+    build_par(b * c * pix, pix, |i, d| {
+        // Destination block i is (c, b) in the forward direction, (b, c) in the inverse.
+        let (bi, ci) = if inverse { (i / c, i % c) } else { (i % b, i / b) };
+        let s = if inverse { (ci * b + bi) * pix } else { (bi * c + ci) * pix };
+        for (d, &v) in d.iter_mut().zip(&src[s..s + pix]) {
+            d.write(v);
+        }
+    })
+}
+
+/// Column matrices up to this many elements are kept from the forward pass for the weight
+/// gradient (16 MB in f32: all of ResNet-18's at 64² input and batch 16, ~120 MB in all);
+/// larger ones are recomputed, so that big inputs do not hold gigabytes for a step.
+const KEEP_COL_MAX: usize = 4 << 20;
+
+/// The output `[B, Cout, Ho, Wo]` and, if small enough to keep, the column matrix.
+fn forward<T: WithDType>(x: &[T], w: &[T], g: &Geom) -> (Vec<T>, Option<Vec<T>>) {
+    let _p = profile::scope("conv.fwd");
+    let (rows, cols) = (g.rows(), g.cols());
+    let owned = if g.is_pointwise() && g.b == 1 { None } else { Some(im2col(x, g)) };
+    let col: &[T] = owned.as_deref().unwrap_or(x);
+    // SAFETY: w is [cout × rows], col [rows × cols], out [cout × cols], all row-major; the
+    // gemm overwrites all of out.
+    let out = unsafe {
+        build_with(g.cout * cols, |o| {
+            gemm_strided(g.cout, cols, rows, o, cols, 1, false, w.as_ptr(), rows, 1, col.as_ptr(), cols, 1)
+        })
+    };
+    let y = if g.b == 1 { out } else { transpose_bc(&out, g.b, g.cout, g.pix(), true) };
+    (y, owned.filter(|c| c.len() <= KEEP_COL_MAX))
+}
+
+/// The convolution as a candle op: `x [B, Cin, H, W]` ⊛ `w [Cout, Cin, K, K]`.
+struct Conv2dOp {
+    stride: usize,
+    padding: usize,
+    /// The forward pass's column matrix, taken by the (first) backward pass.
+    col: Mutex<Option<CpuStorage>>,
+}
+
+impl Conv2dOp {
+    fn geom(&self, x: &Tensor, w: &Tensor) -> Result<Geom> {
+        Geom::new(x.dims(), w.dims(), self.stride, self.padding)
+    }
+
+    fn bwd_t<T: WithDType>(&self, x: &Tensor, w: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = self.geom(x, w)?;
+        let (rows, cols) = (g.rows(), g.cols());
+        let gt = with_slice::<T, _>(grad, "conv2d backward", |gr| {
+            Ok(if g.b == 1 { gr.to_vec() } else { transpose_bc(gr, g.b, g.cout, g.pix(), false) })
+        })?;
+        let dw = if w.track_op() {
+            let _p = profile::scope("conv.bwd_weight");
+            let kept = self.col.lock().unwrap_or_else(|e| e.into_inner()).take();
+            let kept = kept.map(T::cpu_storage_data).transpose()?;
+            let dw = with_slice::<T, _>(x, "conv2d backward", |xs| {
+                let owned = match kept {
+                    Some(c) => Some(c),
+                    None if g.is_pointwise() && g.b == 1 => None,
+                    None => Some(im2col(xs, &g)),
+                };
+                let col: &[T] = owned.as_deref().unwrap_or(xs);
+                // SAFETY: gt is [cout × cols]; colᵀ is col [rows × cols] read with swapped
+                // strides; dw is [cout × rows], overwritten by the gemm.
+                Ok(unsafe {
+                    build_with(g.cout * rows, |d| {
+                        gemm_strided(g.cout, rows, cols, d, rows, 1, false, gt.as_ptr(), cols, 1, col.as_ptr(), 1, cols)
+                    })
+                })
+            })?;
+            Some(from_vec(dw, w.dims())?)
+        } else {
+            None
+        };
+        let dx = if x.track_op() {
+            let _p = profile::scope("conv.bwd_input");
+            let dcol = with_slice::<T, _>(w, "conv2d backward", |ws| {
+                // SAFETY: wᵀ is w [cout × rows] read with swapped strides; gt is
+                // [cout × cols]; dcol is [rows × cols], overwritten by the gemm.
+                Ok(unsafe {
+                    build_with(rows * cols, |d| {
+                        gemm_strided(rows, cols, g.cout, d, cols, 1, false, ws.as_ptr(), 1, rows, gt.as_ptr(), cols, 1)
+                    })
+                })
+            })?;
+            let dx = if g.is_pointwise() && g.b == 1 { dcol } else { col2im(&dcol, &g) };
+            Some(from_vec(dx, x.dims())?)
+        } else {
+            None
+        };
+        Ok((dx, dw))
+    }
+}
+
+impl CustomOp2 for Conv2dOp {
+    fn name(&self) -> &'static str {
+        "hyperpose-conv2d"
+    }
+
+    fn cpu_fwd(&self, s1: &CpuStorage, l1: &Layout, s2: &CpuStorage, l2: &Layout) -> Result<(CpuStorage, Shape)> {
+        let g = Geom::new(l1.dims(), l2.dims(), self.stride, self.padding)?;
+        let shape = Shape::from((g.b, g.cout, g.ho, g.wo));
+        match (s1, s2) {
+            (CpuStorage::F32(_), CpuStorage::F32(_)) => {
+                let (y, col) = forward(cpu_slice::<f32>(s1, l1, "conv2d")?, cpu_slice::<f32>(s2, l2, "conv2d")?, &g);
+                *self.col.lock().unwrap_or_else(|e| e.into_inner()) = col.map(CpuStorage::F32);
+                Ok((CpuStorage::F32(y), shape))
+            }
+            (CpuStorage::F64(_), CpuStorage::F64(_)) => {
+                let (y, col) = forward(cpu_slice::<f64>(s1, l1, "conv2d")?, cpu_slice::<f64>(s2, l2, "conv2d")?, &g);
+                *self.col.lock().unwrap_or_else(|e| e.into_inner()) = col.map(CpuStorage::F64);
+                Ok((CpuStorage::F64(y), shape))
+            }
+            _ => Err(Error::Msg(format!(
+                "conv2d: the fused kernel takes f32 or f64 input and weight of one type, got {:?} and {:?}",
+                s1.dtype(),
+                s2.dtype()
+            ))),
+        }
+    }
+
+    fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        match x.dtype() {
+            DType::F32 => self.bwd_t::<f32>(x, w, grad),
+            DType::F64 => self.bwd_t::<f64>(x, w, grad),
+            d => Err(Error::Msg(format!("conv2d backward: unsupported dtype {d:?}"))),
+        }
+    }
+}
+
+/// `x [B, Cin, H, W]` convolved with `w [Cout, Cin, K, K]` (cross-correlation, as
+/// `Tensor::conv2d`), with `stride` and symmetric zero `padding`; f32 or f64 on the CPU.
+/// Non-contiguous arguments are made contiguous first.
+pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
+    Geom::new(x.dims(), w.dims(), stride, padding)?;
+    x.contiguous()?.apply_op2(&w.contiguous()?, Conv2dOp { stride, padding, col: Mutex::new(None) })
+}

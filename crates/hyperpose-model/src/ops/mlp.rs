@@ -1,0 +1,631 @@
+//! The hypernetwork head's generated MLP as one fused op with a hand-written backward pass.
+//!
+//! For image `b` and embedded query `x_q` (a constant, `[E]`):
+//! `logit_bq = w2_b · relu(x_q W1_b + b1_b) + b2_b`. With candle's ops a training step
+//! materialises the `[B, Q, H]` hidden layer several times (pre-activation, ReLU, their
+//! gradients: 67 MB each at B = 16, Q = 4096, H = 256), runs the elementwise passes on one
+//! thread and spends a third of the backward on the embedding's gradient, which nobody uses.
+//!
+//! Here the forward runs in chunks of [`CHUNK`] queries on rayon threads: one `gemm`
+//! `[C×E]·[E×H]` into a cache-resident buffer, then bias + ReLU + dot with `w2` in one pass
+//! that also records the ReLU mask (one byte per hidden unit, 16 MB instead of the 67 MB of
+//! activations). The backward needs no second product with `W1`: with `g_q` the gradient of
+//! logit `q` and `M` the mask, every parameter gradient follows from one matrix
+//! `A = [x ⊙ g, g]ᵀ M` (`[(E+1)×H]`, a single gemm of the forward's size):
+//!
+//! - `∂W1_ej = w2_j A_ej`, `∂b1_j = w2_j A_Ej` (as `∂z_qj = g_q w2_j M_qj`);
+//! - `∂w2_j = Σ_q g_q relu(z_qj) = Σ_e W1_ej A_ej + b1_j A_Ej` (expanding `z_qj`);
+//! - `∂b2 = Σ_q g_q`.
+//!
+//! The embedding gets no gradient; [`generated_mlp_logits`] refuses a tracked embedding (the
+//! learned SIREN one) so that such a model takes the candle path instead.
+
+use std::sync::Mutex;
+
+use candle_core::{CpuStorage, CustomOp3, Layout, Result as CResult, Shape, Storage, Tensor, WithDType};
+use rayon::prelude::*;
+
+use super::profile;
+
+/// Queries per chunk: the `[C×H]` hidden buffer (256 × 256 floats, 256 KB) stays in L2.
+pub const CHUNK: usize = 256;
+
+/// Logits `[B, Q]` of the generated MLPs `w1 [B, E, H]`, `rest = [b1 | w2 | b2]`
+/// (`[B, 2H+1]`) on embedded queries `emb [B, Q, E]` (a constant), f32 or f64 on the CPU.
+/// Gradients flow to `w1` and `rest`.
+pub fn generated_mlp_logits(w1: &Tensor, rest: &Tensor, emb: &Tensor) -> CResult<Tensor> {
+    if emb.track_op() {
+        candle_core::bail!("fused generated MLP: the embedding must be a constant (it gets no gradient)");
+    }
+    let (b, e, h) = w1.dims3()?;
+    let (rb, rn) = rest.dims2()?;
+    let (eb, q, ee) = emb.dims3()?;
+    if rb != b || rn != 2 * h + 1 || eb != b || ee != e || q == 0 {
+        candle_core::bail!(
+            "fused generated MLP: shapes w1 {:?}, rest {:?}, emb {:?} do not fit [B,E,H], [B,2H+1], [B,Q,E]",
+            w1.dims(),
+            rest.dims(),
+            emb.dims()
+        );
+    }
+    let (w1, rest, emb) = (w1.contiguous()?, rest.contiguous()?, emb.contiguous()?);
+    w1.apply_op3(&rest, &emb, GeneratedMlpOp { b, q, e, h, mask: Mutex::new(None) })
+}
+
+/// The op: sizes and the ReLU mask the forward leaves for the backward.
+struct GeneratedMlpOp {
+    b: usize,
+    q: usize,
+    e: usize,
+    h: usize,
+    /// `[B, Q, H]` bytes, 1 where the hidden pre-activation is positive.
+    mask: Mutex<Option<Vec<u8>>>,
+}
+
+/// The contiguous slice of a tensor's CPU storage.
+fn cpu_slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> CResult<&'a [T]> {
+    let (a, z) =
+        l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("fused op: non-contiguous input".into()))?;
+    Ok(&s.as_slice::<T>()?[a..z])
+}
+
+/// Runs `f` on the contiguous CPU data of `t`.
+fn with_slice<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> CResult<R>) -> CResult<R> {
+    let t = t.contiguous()?;
+    let (s, l) = t.storage_and_layout();
+    match &*s {
+        Storage::Cpu(c) => f(cpu_slice::<T>(c, l)?),
+        _ => candle_core::bail!("fused op: tensor is not on the CPU"),
+    }
+}
+
+/// `c [m×n] (+)= a · b` with explicit (row, column) strides (`c`'s columns are adjacent),
+/// single-threaded.
+///
+/// # Safety
+/// The pointers with their strides must cover `m×k`, `k×n` and `m×n` matrices.
+#[allow(clippy::too_many_arguments)]
+unsafe fn gemm_strided<T: Copy + 'static>(
+    m: usize,
+    n: usize,
+    k: usize,
+    c: *mut T,
+    c_rs: isize,
+    a: *const T,
+    a_rs: isize,
+    a_cs: isize,
+    b: *const T,
+    b_rs: isize,
+    b_cs: isize,
+    accumulate: bool,
+    one: T,
+) {
+    // alpha (the factor of c's old value) is read only when accumulating.
+    gemm::gemm(
+        m,
+        n,
+        k,
+        c,
+        1,
+        c_rs,
+        accumulate,
+        a,
+        a_cs,
+        a_rs,
+        b,
+        b_cs,
+        b_rs,
+        one,
+        one,
+        false,
+        false,
+        false,
+        gemm::Parallelism::None,
+    );
+}
+
+/// Independent partial sums per row (see `density.rs`: one accumulator would serialise the
+/// row's additions on the adder's latency).
+const LANES: usize = 16;
+
+/// Bias + ReLU + dot of each row of `pre [c×H]` into `out [c]`, and the mask bytes.
+#[inline(always)]
+fn epilogue_generic<T: WithDType>(pre: &[T], b1: &[T], w2: &[T], b2: T, out: &mut [T], mask: &mut [u8]) {
+    let h = b1.len();
+    let zero = T::from_f64(0.0);
+    let main = h - h % LANES;
+    for ((row, o), m) in pre.chunks_exact(h).zip(out.iter_mut()).zip(mask.chunks_exact_mut(h)) {
+        let mut acc = [zero; LANES];
+        for (((x, b), w), mm) in row[..main]
+            .chunks_exact(LANES)
+            .zip(b1[..main].chunks_exact(LANES))
+            .zip(w2[..main].chunks_exact(LANES))
+            .zip(m[..main].chunks_exact_mut(LANES))
+        {
+            for l in 0..LANES {
+                let z = x[l] + b[l];
+                let pos = z > zero;
+                mm[l] = pos as u8;
+                acc[l] += if pos { z } else { zero } * w[l];
+            }
+        }
+        let mut total = zero;
+        for a in acc {
+            total += a;
+        }
+        for j in main..h {
+            let z = row[j] + b1[j];
+            let pos = z > zero;
+            m[j] = pos as u8;
+            if pos {
+                total += z * w2[j];
+            }
+        }
+        *o = total + b2;
+    }
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx512f")]
+unsafe fn epilogue_avx512<T: WithDType>(pre: &[T], b1: &[T], w2: &[T], b2: T, out: &mut [T], mask: &mut [u8]) {
+    epilogue_generic(pre, b1, w2, b2, out, mask)
+}
+
+#[cfg(target_arch = "x86_64")]
+#[target_feature(enable = "avx2,fma")]
+unsafe fn epilogue_avx2<T: WithDType>(pre: &[T], b1: &[T], w2: &[T], b2: T, out: &mut [T], mask: &mut [u8]) {
+    epilogue_generic(pre, b1, w2, b2, out, mask)
+}
+
+fn epilogue<T: WithDType>(pre: &[T], b1: &[T], w2: &[T], b2: T, out: &mut [T], mask: &mut [u8]) {
+    #[cfg(target_arch = "x86_64")]
+    {
+        if is_x86_feature_detected!("avx512f") {
+            // SAFETY: the CPU supports AVX-512F, checked just above.
+            return unsafe { epilogue_avx512(pre, b1, w2, b2, out, mask) };
+        }
+        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            // SAFETY: the CPU supports AVX2 and FMA, checked just above.
+            return unsafe { epilogue_avx2(pre, b1, w2, b2, out, mask) };
+        }
+    }
+    epilogue_generic(pre, b1, w2, b2, out, mask)
+}
+
+/// `dst = mask as T`, vectorisable.
+#[inline(always)]
+fn expand_mask<T: WithDType>(mask: &[u8], dst: &mut [T]) {
+    let (zero, one) = (T::from_f64(0.0), T::from_f64(1.0));
+    for (d, &m) in dst.iter_mut().zip(mask) {
+        *d = if m != 0 { one } else { zero };
+    }
+}
+
+impl GeneratedMlpOp {
+    fn forward<T: WithDType>(&self, w1: &[T], rest: &[T], emb: &[T]) -> Vec<T> {
+        let (q, e, h) = (self.q, self.e, self.h);
+        let mut out = vec![T::from_f64(0.0); self.b * q];
+        let mut mask = vec![0u8; self.b * q * h];
+        out.par_chunks_mut(q).zip(mask.par_chunks_mut(q * h)).enumerate().for_each(|(b, (o, m))| {
+            let w1 = &w1[b * e * h..(b + 1) * e * h];
+            let r = &rest[b * (2 * h + 1)..(b + 1) * (2 * h + 1)];
+            let (b1, w2, b2) = (&r[..h], &r[h..2 * h], r[2 * h]);
+            let emb = &emb[b * q * e..(b + 1) * q * e];
+            o.par_chunks_mut(CHUNK).zip(m.par_chunks_mut(CHUNK * h)).enumerate().for_each_init(
+                || vec![T::from_f64(0.0); CHUNK * h],
+                |pre, (c, (o, m))| {
+                    let n = o.len();
+                    let x = &emb[c * CHUNK * e..(c * CHUNK + n) * e];
+                    // SAFETY: x is n×e, w1 is e×h and pre holds at least n×h, all row-major.
+                    unsafe {
+                        gemm_strided(
+                            n,
+                            h,
+                            e,
+                            pre.as_mut_ptr(),
+                            h as isize,
+                            x.as_ptr(),
+                            e as isize,
+                            1,
+                            w1.as_ptr(),
+                            h as isize,
+                            1,
+                            false,
+                            T::from_f64(1.0),
+                        )
+                    };
+                    epilogue(&pre[..n * h], b1, w2, b2, o, m);
+                },
+            );
+        });
+        *self.mask.lock().unwrap_or_else(|e| e.into_inner()) = Some(mask);
+        out
+    }
+
+    /// Gradients of `w1` (`[B·E·H]`) and `rest` (`[B·(2H+1)]`) given the logits' gradient.
+    fn backward<T: WithDType>(&self, w1: &[T], rest: &[T], emb: &[T], g: &[T], mask: &[u8]) -> (Vec<T>, Vec<T>) {
+        let (nb, q, e, h) = (self.b, self.q, self.e, self.h);
+        let zero = T::from_f64(0.0);
+        let nchunks = q.div_ceil(CHUNK);
+        // Enough independent tasks for every thread even with few images; each sums its
+        // chunks into its own A, and the groups of an image are added afterwards.
+        let groups = (2 * rayon::current_num_threads()).div_ceil(nb).clamp(1, nchunks);
+        let per_group = nchunks.div_ceil(groups);
+        let ea = e + 1;
+        let partial: Vec<Vec<T>> = (0..nb * groups)
+            .into_par_iter()
+            .map_init(
+                || (vec![zero; CHUNK * ea], vec![zero; CHUNK * h]),
+                |(xg, mf), t| {
+                    let (b, grp) = (t / groups, t % groups);
+                    let mut a = vec![zero; ea * h];
+                    let mut first = true;
+                    for c in grp * per_group..((grp + 1) * per_group).min(nchunks) {
+                        let q0 = c * CHUNK;
+                        let n = CHUNK.min(q - q0);
+                        let gq = &g[b * q + q0..b * q + q0 + n];
+                        let x = &emb[(b * q + q0) * e..(b * q + q0 + n) * e];
+                        for ((row, xr), &gv) in xg.chunks_exact_mut(ea).zip(x.chunks_exact(e)).zip(gq) {
+                            for (d, &v) in row[..e].iter_mut().zip(xr) {
+                                *d = v * gv;
+                            }
+                            row[e] = gv;
+                        }
+                        let m = &mask[(b * q + q0) * h..(b * q + q0 + n) * h];
+                        expand_mask(m, &mut mf[..n * h]);
+                        // A [ea×h] (+)= xgᵀ [ea×n] · mf [n×h]; xgᵀ is xg read column-major.
+                        // SAFETY: xg holds n×ea, mf n×h and a ea×h values, row-major.
+                        unsafe {
+                            gemm_strided(
+                                ea,
+                                h,
+                                n,
+                                a.as_mut_ptr(),
+                                h as isize,
+                                xg.as_ptr(),
+                                1,
+                                ea as isize,
+                                mf.as_ptr(),
+                                h as isize,
+                                1,
+                                !first,
+                                T::from_f64(1.0),
+                            )
+                        };
+                        first = false;
+                    }
+                    a
+                },
+            )
+            .collect();
+        let mut dw1 = vec![zero; nb * e * h];
+        let mut drest = vec![zero; nb * (2 * h + 1)];
+        dw1.par_chunks_mut(e * h).zip(drest.par_chunks_mut(2 * h + 1)).enumerate().for_each(|(b, (dw1, dr))| {
+            let mut a = partial[b * groups].clone();
+            for p in &partial[b * groups + 1..(b + 1) * groups] {
+                a.iter_mut().zip(p).for_each(|(x, &y)| *x += y);
+            }
+            let w1 = &w1[b * e * h..(b + 1) * e * h];
+            let r = &rest[b * (2 * h + 1)..(b + 1) * (2 * h + 1)];
+            let (b1, w2) = (&r[..h], &r[h..2 * h]);
+            let (db1, rem) = dr.split_at_mut(h);
+            let (dw2, db2) = rem.split_at_mut(h);
+            let last = &a[e * h..];
+            for j in 0..h {
+                db1[j] = w2[j] * last[j];
+                dw2[j] = b1[j] * last[j];
+            }
+            for ((dr, ar), wr) in dw1.chunks_exact_mut(h).zip(a.chunks_exact(h)).zip(w1.chunks_exact(h)) {
+                for j in 0..h {
+                    dr[j] = w2[j] * ar[j];
+                    dw2[j] += wr[j] * ar[j];
+                }
+            }
+            let mut s = zero;
+            for &v in &g[b * q..(b + 1) * q] {
+                s += v;
+            }
+            db2[0] = s;
+        });
+        (dw1, drest)
+    }
+}
+
+impl CustomOp3 for GeneratedMlpOp {
+    fn name(&self) -> &'static str {
+        "fused-generated-mlp"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let _g = profile::scope("head.fwd");
+        let shape = Shape::from((self.b, self.q));
+        let out = match s1 {
+            CpuStorage::F32(_) => {
+                CpuStorage::F32(self.forward::<f32>(cpu_slice(s1, l1)?, cpu_slice(s2, l2)?, cpu_slice(s3, l3)?))
+            }
+            CpuStorage::F64(_) => {
+                CpuStorage::F64(self.forward::<f64>(cpu_slice(s1, l1)?, cpu_slice(s2, l2)?, cpu_slice(s3, l3)?))
+            }
+            _ => candle_core::bail!("fused generated MLP: f32 or f64 only"),
+        };
+        Ok((out, shape))
+    }
+
+    fn bwd(
+        &self,
+        w1: &Tensor,
+        rest: &Tensor,
+        emb: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let _g = profile::scope("head.bwd");
+        let guard = self.mask.lock().unwrap_or_else(|e| e.into_inner());
+        let mask = guard
+            .as_deref()
+            .ok_or_else(|| candle_core::Error::Msg("fused generated MLP: backward before forward".into()))?;
+        fn run<T: WithDType>(
+            op: &GeneratedMlpOp,
+            w1: &Tensor,
+            rest: &Tensor,
+            emb: &Tensor,
+            grad: &Tensor,
+            mask: &[u8],
+        ) -> CResult<(Vec<T>, Vec<T>)> {
+            with_slice::<T, _>(w1, |w1| {
+                with_slice::<T, _>(rest, |rest| {
+                    with_slice::<T, _>(emb, |emb| with_slice::<T, _>(grad, |g| Ok(op.backward(w1, rest, emb, g, mask))))
+                })
+            })
+        }
+        let dev = w1.device();
+        let (dw1, drest) = match w1.dtype() {
+            candle_core::DType::F32 => {
+                let (a, b) = run::<f32>(self, w1, rest, emb, grad, mask)?;
+                (Tensor::from_vec(a, w1.shape(), dev)?, Tensor::from_vec(b, rest.shape(), dev)?)
+            }
+            candle_core::DType::F64 => {
+                let (a, b) = run::<f64>(self, w1, rest, emb, grad, mask)?;
+                (Tensor::from_vec(a, w1.shape(), dev)?, Tensor::from_vec(b, rest.shape(), dev)?)
+            }
+            d => candle_core::bail!("fused generated MLP: f32 or f64 only, got {d:?}"),
+        };
+        Ok((Some(dw1), Some(drest), None))
+    }
+}
+
+/// Output rows of the hyper-layer per task: a `[512×F]` block of the weight (1 MB at F = 512).
+const LINEAR_ROWS: usize = 512;
+
+/// `y [B, N] = x [B, F] · wᵀ + bias` (`w [N, F]`, `bias [N]`) for a small batch and a wide
+/// output, as the hypernetwork's hyper-layer is (`[16×512]·[512×18945]`), f32 or f64 on the
+/// CPU.
+///
+/// candle's `x.matmul(&w.t())` + broadcast add computes the weight gradient as `[F×N]`, then
+/// transposes it into a strided copy of the 38 MB weight on one thread, and broadcasts the
+/// bias' gradient through a reduction; here the three gradients come out of gemms over
+/// blocks of `N` on rayon threads, in the weight's own layout, and `x` gets none when it is a
+/// constant.
+pub fn linear(x: &Tensor, w: &Tensor, bias: &Tensor) -> CResult<Tensor> {
+    let (b, f) = x.dims2()?;
+    let (n, wf) = w.dims2()?;
+    if wf != f || bias.dims() != [n] {
+        candle_core::bail!(
+            "fused linear: shapes x {:?}, w {:?}, bias {:?} do not fit [B,F], [N,F], [N]",
+            x.dims(),
+            w.dims(),
+            bias.dims()
+        );
+    }
+    let (x, w, bias) = (x.contiguous()?, w.contiguous()?, bias.contiguous()?);
+    x.apply_op3(&w, &bias, LinearOp { b, f, n })
+}
+
+/// (∂x if wanted, ∂w, ∂bias).
+type LinearGrads<T> = (Option<Vec<T>>, Vec<T>, Vec<T>);
+
+struct LinearOp {
+    b: usize,
+    f: usize,
+    n: usize,
+}
+
+/// A raw pointer that may cross threads: every task writes a disjoint set of columns.
+#[derive(Clone, Copy)]
+struct SendPtr<T>(*mut T);
+// SAFETY: used only to write disjoint elements from rayon tasks (see `LinearOp::forward`).
+unsafe impl<T> Send for SendPtr<T> {}
+// SAFETY: as above.
+unsafe impl<T> Sync for SendPtr<T> {}
+
+impl LinearOp {
+    fn forward<T: WithDType>(&self, x: &[T], w: &[T], bias: &[T]) -> Vec<T> {
+        let (nb, f, n) = (self.b, self.f, self.n);
+        let mut y = vec![T::from_f64(0.0); nb * n];
+        let yp = SendPtr(y.as_mut_ptr());
+        (0..n.div_ceil(LINEAR_ROWS)).into_par_iter().for_each(move |c| {
+            let yp = yp;
+            let n0 = c * LINEAR_ROWS;
+            let len = LINEAR_ROWS.min(n - n0);
+            // SAFETY: y[:, n0..n0+len] (row stride n) is written by this task only; x is
+            // nb×f and w's rows n0..n0+len, read as wᵀ (k stride 1, column stride f).
+            unsafe {
+                gemm_strided(
+                    nb,
+                    len,
+                    f,
+                    yp.0.add(n0),
+                    n as isize,
+                    x.as_ptr(),
+                    f as isize,
+                    1,
+                    w.as_ptr().add(n0 * f),
+                    1,
+                    f as isize,
+                    false,
+                    T::from_f64(1.0),
+                );
+                for r in 0..nb {
+                    for j in 0..len {
+                        let p = yp.0.add(r * n + n0 + j);
+                        *p += bias[n0 + j];
+                    }
+                }
+            }
+        });
+        y
+    }
+
+    /// (∂x if wanted, ∂w, ∂bias) of `dy [B, N]`.
+    fn backward<T: WithDType>(&self, x: &[T], w: &[T], dy: &[T], want_dx: bool) -> LinearGrads<T> {
+        let (nb, f, n) = (self.b, self.f, self.n);
+        let zero = T::from_f64(0.0);
+        let one = T::from_f64(1.0);
+        let mut dw = vec![zero; n * f];
+        let mut db = vec![zero; n];
+        let partial_dx: Vec<Vec<T>> = dw
+            .par_chunks_mut(LINEAR_ROWS * f)
+            .zip(db.par_chunks_mut(LINEAR_ROWS))
+            .enumerate()
+            .map(|(c, (dw, db))| {
+                let n0 = c * LINEAR_ROWS;
+                let len = db.len();
+                // SAFETY: dw is len×f; dyᵀ's rows n0..n0+len are dy's columns (row stride 1,
+                // column stride n); x is nb×f.
+                unsafe {
+                    gemm_strided(
+                        len,
+                        f,
+                        nb,
+                        dw.as_mut_ptr(),
+                        f as isize,
+                        dy.as_ptr().add(n0),
+                        1,
+                        n as isize,
+                        x.as_ptr(),
+                        f as isize,
+                        1,
+                        false,
+                        one,
+                    )
+                };
+                for (j, d) in db.iter_mut().enumerate() {
+                    let mut s = zero;
+                    for r in 0..nb {
+                        s += dy[r * n + n0 + j];
+                    }
+                    *d = s;
+                }
+                if !want_dx {
+                    return Vec::new();
+                }
+                let mut dx = vec![zero; nb * f];
+                // SAFETY: dx is nb×f; dy[:, n0..n0+len] (row stride n) and w's rows
+                // n0..n0+len (len×f) are in bounds.
+                unsafe {
+                    gemm_strided(
+                        nb,
+                        f,
+                        len,
+                        dx.as_mut_ptr(),
+                        f as isize,
+                        dy.as_ptr().add(n0),
+                        n as isize,
+                        1,
+                        w.as_ptr().add(n0 * f),
+                        f as isize,
+                        1,
+                        false,
+                        one,
+                    )
+                };
+                dx
+            })
+            .collect();
+        let dx = want_dx.then(|| {
+            let mut dx = vec![zero; nb * f];
+            for p in &partial_dx {
+                dx.iter_mut().zip(p).for_each(|(a, &b)| *a += b);
+            }
+            dx
+        });
+        (dx, dw, db)
+    }
+}
+
+impl CustomOp3 for LinearOp {
+    fn name(&self) -> &'static str {
+        "fused-linear"
+    }
+
+    fn cpu_fwd(
+        &self,
+        s1: &CpuStorage,
+        l1: &Layout,
+        s2: &CpuStorage,
+        l2: &Layout,
+        s3: &CpuStorage,
+        l3: &Layout,
+    ) -> CResult<(CpuStorage, Shape)> {
+        let _g = profile::scope("head.linear.fwd");
+        let shape = Shape::from((self.b, self.n));
+        let out = match s1 {
+            CpuStorage::F32(_) => {
+                CpuStorage::F32(self.forward::<f32>(cpu_slice(s1, l1)?, cpu_slice(s2, l2)?, cpu_slice(s3, l3)?))
+            }
+            CpuStorage::F64(_) => {
+                CpuStorage::F64(self.forward::<f64>(cpu_slice(s1, l1)?, cpu_slice(s2, l2)?, cpu_slice(s3, l3)?))
+            }
+            _ => candle_core::bail!("fused linear: f32 or f64 only"),
+        };
+        Ok((out, shape))
+    }
+
+    fn bwd(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        bias: &Tensor,
+        _res: &Tensor,
+        grad: &Tensor,
+    ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
+        let _g = profile::scope("head.linear.bwd");
+        let want_dx = x.track_op();
+        fn run<T: WithDType>(
+            op: &LinearOp,
+            x: &Tensor,
+            w: &Tensor,
+            grad: &Tensor,
+            want_dx: bool,
+        ) -> CResult<LinearGrads<T>> {
+            with_slice::<T, _>(x, |x| {
+                with_slice::<T, _>(w, |w| with_slice::<T, _>(grad, |g| Ok(op.backward(x, w, g, want_dx))))
+            })
+        }
+        let dev = w.device();
+        macro_rules! finish {
+            ($t:ty) => {{
+                let (dx, dw, db) = run::<$t>(self, x, w, grad, want_dx)?;
+                let dx = match dx {
+                    Some(v) => Some(Tensor::from_vec(v, x.shape(), dev)?),
+                    None => None,
+                };
+                (dx, Tensor::from_vec(dw, w.shape(), dev)?, Tensor::from_vec(db, bias.shape(), dev)?)
+            }};
+        }
+        let (dx, dw, db) = match w.dtype() {
+            candle_core::DType::F32 => finish!(f32),
+            candle_core::DType::F64 => finish!(f64),
+            d => candle_core::bail!("fused linear: f32 or f64 only, got {d:?}"),
+        };
+        Ok((dx, Some(dw), Some(db)))
+    }
+}

@@ -1,0 +1,225 @@
+//! The fused generated-MLP op ([`hyperpose_model::ops::mlp`]) against candle's ops: values
+//! (f32), gradients against candle's autograd (f32) and against finite differences (f64).
+
+use candle_core::{DType, Device, Tensor, Var};
+use hyperpose_model::head::GeneratedMlp;
+use hyperpose_model::ops::mlp::{generated_mlp_logits, CHUNK};
+
+/// Deterministic values in [-scale, scale] (splitmix64).
+fn values(n: usize, seed: u64, scale: f64) -> Vec<f64> {
+    let mut s = seed;
+    (0..n)
+        .map(|_| {
+            s = s.wrapping_add(0x9E37_79B9_7F4A_7C15);
+            let mut z = s;
+            z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
+            z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
+            z ^= z >> 31;
+            ((z >> 11) as f64 / (1u64 << 53) as f64 * 2.0 - 1.0) * scale
+        })
+        .collect()
+}
+
+struct Case {
+    w1: Tensor,
+    rest: Tensor,
+    emb: Tensor,
+    /// Weights of the test loss Σ c·logit, so that the logits' gradient is `c`.
+    c: Tensor,
+    h: usize,
+}
+
+fn case(b: usize, q: usize, e: usize, h: usize, dtype: DType, seed: u64) -> Case {
+    let dev = Device::Cpu;
+    let t = |v: Vec<f64>, shape: &[usize]| Tensor::from_vec(v, shape, &dev).unwrap().to_dtype(dtype).unwrap();
+    Case {
+        w1: t(values(b * e * h, seed, (3.0 / e as f64).sqrt()), &[b, e, h]),
+        rest: t(values(b * (2 * h + 1), seed + 1, 0.5), &[b, 2 * h + 1]),
+        emb: t(values(b * q * e, seed + 2, 1.0), &[b, q, e]),
+        c: t(values(b * q, seed + 3, 1.0), &[b, q]),
+        h,
+    }
+}
+
+/// The candle reference: the head's own [`GeneratedMlp::logits`].
+fn reference(w1: &Tensor, rest: &Tensor, emb: &Tensor, h: usize) -> Tensor {
+    let mlp = GeneratedMlp {
+        w1: w1.clone(),
+        b1: rest.narrow(1, 0, h).unwrap(),
+        w2: rest.narrow(1, h, h).unwrap(),
+        b2: rest.narrow(1, 2 * h, 1).unwrap(),
+    };
+    mlp.logits(emb).unwrap()
+}
+
+fn flat(t: &Tensor) -> Vec<f64> {
+    t.to_dtype(DType::F64).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+}
+
+/// max |a − b| / max(max |b|, floor).
+fn rel_err(a: &[f64], b: &[f64], floor: f64) -> f64 {
+    assert_eq!(a.len(), b.len());
+    let scale = b.iter().fold(floor, |m, v| m.max(v.abs()));
+    a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max) / scale
+}
+
+/// (B, Q, E, H): Q below, at and off a multiple of the chunk; H off the 16 lanes.
+const SIZES: [(usize, usize, usize, usize); 5] =
+    [(1, 1, 1, 1), (2, 5, 3, 17), (3, CHUNK, 9, 32), (2, CHUNK + 57, 72, 256), (5, 3 * CHUNK - 1, 12, 40)];
+
+#[test]
+fn values_match_candle_f32() {
+    for (i, &(b, q, e, h)) in SIZES.iter().enumerate() {
+        let c = case(b, q, e, h, DType::F32, 10 * i as u64);
+        let fused = generated_mlp_logits(&c.w1, &c.rest, &c.emb).unwrap();
+        assert_eq!(fused.dims(), &[b, q]);
+        let r = reference(&c.w1, &c.rest, &c.emb, h);
+        let err = rel_err(&flat(&fused), &flat(&r), 1e-3);
+        assert!(err < 1e-5, "B={b} Q={q} E={e} H={h}: relative error {err:e}");
+    }
+}
+
+#[test]
+fn gradients_match_candle_autograd_f32() {
+    for (i, &(b, q, e, h)) in SIZES.iter().enumerate() {
+        let c = case(b, q, e, h, DType::F32, 100 + 10 * i as u64);
+        let grads = |fused: bool| {
+            let w1 = Var::from_tensor(&c.w1).unwrap();
+            let rest = Var::from_tensor(&c.rest).unwrap();
+            let l = if fused {
+                generated_mlp_logits(w1.as_tensor(), rest.as_tensor(), &c.emb).unwrap()
+            } else {
+                reference(w1.as_tensor(), rest.as_tensor(), &c.emb, c.h)
+            };
+            let g = (l * &c.c).unwrap().sum_all().unwrap().backward().unwrap();
+            (flat(g.get(w1.as_tensor()).unwrap()), flat(g.get(rest.as_tensor()).unwrap()))
+        };
+        let (fw1, frest) = grads(true);
+        let (rw1, rrest) = grads(false);
+        let (e1, e2) = (rel_err(&fw1, &rw1, 1e-3), rel_err(&frest, &rrest, 1e-3));
+        assert!(e1 < 1e-5 && e2 < 1e-5, "B={b} Q={q} E={e} H={h}: dW1 error {e1:e}, d[b1|w2|b2] error {e2:e}");
+    }
+}
+
+#[test]
+fn gradients_match_finite_differences_f64() {
+    for (i, &(b, q, e, h)) in SIZES[..3].iter().chain(&SIZES[4..]).enumerate() {
+        let c = case(b, q, e, h, DType::F64, 1000 + 10 * i as u64);
+        let loss = |w1: &Tensor, rest: &Tensor| -> f64 {
+            let l = generated_mlp_logits(w1, rest, &c.emb).unwrap();
+            (l * &c.c).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap()
+        };
+        let w1 = Var::from_tensor(&c.w1).unwrap();
+        let rest = Var::from_tensor(&c.rest).unwrap();
+        let l = generated_mlp_logits(w1.as_tensor(), rest.as_tensor(), &c.emb).unwrap();
+        let g = (l * &c.c).unwrap().sum_all().unwrap().backward().unwrap();
+        for (which, var) in [("w1", &w1), ("rest", &rest)] {
+            let analytic = flat(g.get(var.as_tensor()).unwrap());
+            let base = flat(var.as_tensor());
+            let shape = var.as_tensor().shape().clone();
+            // Every entry for small tensors, an even sample of 64 otherwise.
+            let step = (base.len() / 64).max(1);
+            for k in (0..base.len()).step_by(step) {
+                let eps = 1e-6;
+                let at = |d: f64| {
+                    let mut v = base.clone();
+                    v[k] += d;
+                    let t = Tensor::from_vec(v, &shape, &Device::Cpu).unwrap();
+                    if which == "w1" {
+                        loss(&t, &c.rest)
+                    } else {
+                        loss(&c.w1, &t)
+                    }
+                };
+                let fd = (at(eps) - at(-eps)) / (2.0 * eps);
+                let tol = 1e-6 * (1.0 + fd.abs());
+                assert!(
+                    (fd - analytic[k]).abs() < tol,
+                    "B={b} Q={q} E={e} H={h} d{which}[{k}]: analytic {} vs finite difference {fd}",
+                    analytic[k]
+                );
+            }
+        }
+    }
+}
+
+#[test]
+fn rejects_tracked_embedding_and_bad_shapes() {
+    let c = case(2, 7, 3, 4, DType::F32, 7);
+    let emb = Var::from_tensor(&c.emb).unwrap();
+    let err = generated_mlp_logits(&c.w1, &c.rest, emb.as_tensor()).unwrap_err().to_string();
+    assert!(err.contains("constant"), "{err}");
+    let short = c.rest.narrow(1, 0, 8).unwrap();
+    let err = generated_mlp_logits(&c.w1, &short, &c.emb).unwrap_err().to_string();
+    assert!(err.contains("do not fit"), "{err}");
+    let one_image = c.emb.narrow(0, 0, 1).unwrap();
+    assert!(generated_mlp_logits(&c.w1, &c.rest, &one_image).is_err());
+}
+
+/// The fused hyper-layer: values and gradients against `x·wᵀ + b` in candle (f32), gradients
+/// against finite differences (f64), and no gradient for a constant input.
+#[test]
+fn linear_matches_candle_and_finite_differences() {
+    use hyperpose_model::ops::mlp::linear;
+    let dev = Device::Cpu;
+    // (B, F, N): N below, at and off a multiple of the 512-row blocks.
+    for (i, &(b, f, n)) in [(1, 1, 1), (3, 7, 513), (16, 64, 1100)].iter().enumerate() {
+        let s = 5000 + 10 * i as u64;
+        let t =
+            |v: Vec<f64>, shape: &[usize], dt: DType| Tensor::from_vec(v, shape, &dev).unwrap().to_dtype(dt).unwrap();
+        for dt in [DType::F32, DType::F64] {
+            let x = Var::from_tensor(&t(values(b * f, s, 1.0), &[b, f], dt)).unwrap();
+            let w = Var::from_tensor(&t(values(n * f, s + 1, 0.3), &[n, f], dt)).unwrap();
+            let bias = Var::from_tensor(&t(values(n, s + 2, 0.3), &[n], dt)).unwrap();
+            let c = t(values(b * n, s + 3, 1.0), &[b, n], dt);
+            let run = |fused: bool| {
+                let y = if fused {
+                    linear(x.as_tensor(), w.as_tensor(), bias.as_tensor()).unwrap()
+                } else {
+                    x.as_tensor().matmul(&w.as_tensor().t().unwrap()).unwrap().broadcast_add(bias.as_tensor()).unwrap()
+                };
+                let g = (&y * &c).unwrap().sum_all().unwrap().backward().unwrap();
+                let grads: Vec<Vec<f64>> =
+                    [x.as_tensor(), w.as_tensor(), bias.as_tensor()].iter().map(|v| flat(g.get(v).unwrap())).collect();
+                (flat(&y), grads)
+            };
+            let (yf, gf) = run(true);
+            let (yc, gc) = run(false);
+            let tol = if dt == DType::F32 { 1e-5 } else { 1e-12 };
+            let ey = rel_err(&yf, &yc, 1e-3);
+            assert!(ey < tol, "B={b} F={f} N={n} {dt:?}: value error {ey:e}");
+            for (k, (a, r)) in gf.iter().zip(&gc).enumerate() {
+                let e = rel_err(a, r, 1e-3);
+                assert!(e < tol, "B={b} F={f} N={n} {dt:?}: gradient {k} error {e:e}");
+            }
+            if dt == DType::F64 {
+                // Finite differences on a sample of w's entries.
+                let base = flat(w.as_tensor());
+                for k in (0..base.len()).step_by((base.len() / 16).max(1)) {
+                    let at = |d: f64| {
+                        let mut v = base.clone();
+                        v[k] += d;
+                        let wt = Tensor::from_vec(v, (n, f), &dev).unwrap();
+                        let y = linear(x.as_tensor(), &wt, bias.as_tensor()).unwrap();
+                        (y * &c).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap()
+                    };
+                    let fd = (at(1e-6) - at(-1e-6)) / 2e-6;
+                    assert!((fd - gf[1][k]).abs() < 1e-6 * (1.0 + fd.abs()), "dw[{k}]: {} vs {fd}", gf[1][k]);
+                }
+            }
+        }
+        // A constant input gets no gradient.
+        let x = Tensor::from_vec(values(b * f, s, 1.0), (b, f), &dev).unwrap().to_dtype(DType::F32).unwrap();
+        let w = Var::from_tensor(
+            &Tensor::from_vec(values(n * f, s + 1, 0.3), (n, f), &dev).unwrap().to_dtype(DType::F32).unwrap(),
+        )
+        .unwrap();
+        let bias = Tensor::zeros(n, DType::F32, &dev).unwrap();
+        let g = linear(&x, w.as_tensor(), &bias).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(g.get(&x).is_none() && g.get(w.as_tensor()).is_some());
+    }
+    let x = Tensor::zeros((2, 3), DType::F32, &dev).unwrap();
+    let w = Tensor::zeros((4, 5), DType::F32, &dev).unwrap();
+    let err = linear(&x, &w, &Tensor::zeros(4, DType::F32, &dev).unwrap()).unwrap_err().to_string();
+    assert!(err.contains("do not fit"), "{err}");
+}
