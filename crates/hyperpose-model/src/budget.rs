@@ -131,12 +131,16 @@ pub fn next_chunk(done: u64, end: u64, chunk: u64, left_s: f64, seconds_per_step
 ///
 /// The run is cut into chunks of `cfg.checkpoint_every` iterations (a tenth of the run when
 /// that is 0); after each chunk the clock is read and the next chunk shortened to what fits
-/// at the rate measured so far, so the run stops within about one step of the budget. Every
+/// at the rate measured so far, so the run stops within about one step of the budget. With
+/// `replan_cap` (for a length that was planned from the budget, not fixed by the user) the
+/// length itself is re-planned from the measured rate, up to the cap, so that the cosine
+/// schedule ends at the budget instead of being cut off mid-decay. Every
 /// chunk ends with a checkpoint (and a metrics line), so the folder is a complete run.
 pub fn train_within(
     cfg: TrainConfig,
     run_dir: &Path,
     budget_seconds: Option<f64>,
+    replan_cap: Option<u64>,
     opts: &TrainOptions,
 ) -> Result<BudgetSummary> {
     if let Some(b) = budget_seconds.filter(|b| !(b.is_finite() && *b > 0.0)) {
@@ -150,12 +154,26 @@ pub fn train_within(
     let start = Instant::now();
     let mut losses = Vec::new();
     let mut stopped_at_budget = false;
-    while trainer.step() < planned {
+    let mut end = planned;
+    while trainer.step() < end {
         let done = trainer.step();
         let elapsed = start.elapsed().as_secs_f64();
         let rate = (done > 0).then(|| elapsed / done as f64);
         let left = budget_seconds.map_or(f64::INFINITY, |b| b - elapsed);
-        let n = next_chunk(done, planned, chunk, left, rate);
+        // A probe of a few steps misjudges the steady rate (data loading, checkpoints, other
+        // load): re-plan the length so that the cosine schedule still ends at the budget
+        // instead of being cut off mid-decay. Small deviations are left alone.
+        if let (Some(r), Some(_), Some(cap)) = (rate, budget_seconds, replan_cap) {
+            let fit = (done + (left.max(0.0) / r).floor() as u64).min(cap);
+            if fit > done && (fit as f64 - end as f64).abs() > 0.02 * end as f64 {
+                trainer.set_iterations(fit)?;
+                if opts.progress {
+                    eprintln!("[budget] {r:.3} s/step measured: schedule re-planned from {end} to {fit} iterations");
+                }
+                end = fit;
+            }
+        }
+        let n = next_chunk(done, end, chunk, left, rate);
         if n == 0 {
             stopped_at_budget = true;
             break;
@@ -178,6 +196,7 @@ pub fn train_within(
 #[cfg(test)]
 mod tests {
     use super::*;
+    use crate::checkpoint::STATE_FILE;
     use crate::{HeadConfig, ModelConfig};
 
     #[test]
@@ -223,12 +242,12 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("hyperpose-budget-{}", std::process::id()));
         let _ = std::fs::remove_dir_all(&dir);
         // No budget: every planned iteration, in chunks of checkpoint_every.
-        let full = train_within(tiny(5), &dir.join("full"), None, &TrainOptions::default()).unwrap();
+        let full = train_within(tiny(5), &dir.join("full"), None, None, &TrainOptions::default()).unwrap();
         assert_eq!((full.steps, full.planned, full.stopped_at_budget), (5, 5, false));
         assert_eq!(full.losses.len(), 5);
         assert!(dir.join("full").join(STATE_FILE).is_file());
         // A budget far too small for the plan: the first chunk runs, then the clock stops it.
-        let cut = train_within(tiny(1000), &dir.join("cut"), Some(1e-3), &TrainOptions::default()).unwrap();
+        let cut = train_within(tiny(1000), &dir.join("cut"), Some(1e-3), None, &TrainOptions::default()).unwrap();
         assert!(cut.stopped_at_budget, "{cut:?}");
         assert_eq!(cut.steps, 2, "only the first chunk fits");
         assert_eq!(cut.planned, 1000);
@@ -237,8 +256,8 @@ mod tests {
             serde_json::from_slice(&std::fs::read(dir.join("cut").join(STATE_FILE)).unwrap()).unwrap();
         assert_eq!(state["step"], 2);
         // A second run into the same folder is refused.
-        let again = train_within(tiny(5), &dir.join("full"), None, &TrainOptions::default()).unwrap_err();
-        assert!(again.to_string().contains("already holds a checkpoint"), "{again}");
+        let again = train_within(tiny(5), &dir.join("full"), None, None, &TrainOptions::default()).unwrap_err();
+        assert!(again.to_string().contains("already holds a run"), "{again}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

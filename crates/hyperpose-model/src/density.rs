@@ -663,7 +663,7 @@ impl OrbitCtx<'_> {
 }
 
 /// `c [rows×n] = a [rows×k] (row stride a_rs) · b [k×n]`, all row-major.
-fn gemm_row_major(rows: usize, n: usize, k: usize, a: &[f32], a_rs: usize, b: &[f32], c: &mut [f32]) {
+pub(crate) fn gemm_row_major(rows: usize, n: usize, k: usize, a: &[f32], a_rs: usize, b: &[f32], c: &mut [f32]) {
     assert!(rows == 0 || (a.len() >= (rows - 1) * a_rs + k && b.len() >= k * n && c.len() >= rows * n), "gemm shapes");
     // SAFETY: the assertion above checks that the pointers cover the three matrices with the
     // given strides (column stride 1).

@@ -10,6 +10,7 @@
 
 use rayon::prelude::*;
 
+use crate::density::gemm_row_major;
 use crate::embedding::CpuEmbedding;
 
 /// Rows per chunk: two `[CHUNK × 256]` buffers stay in L2.
@@ -46,10 +47,10 @@ impl CpuIpdf {
             |(emb, a, b), (o, rots)| {
                 let c = rots.len();
                 embedding.embed_chunk(rots, &mut emb[..c * e]);
-                matmul(c, w, e, &emb[..c * e], &self.w_rot, &mut a[..c * w]);
+                gemm_row_major(c, w, e, &emb[..c * e], e, &self.w_rot, &mut a[..c * w]);
                 bias_relu(&mut a[..c * w], &self.b_first);
                 for (wl, bl) in &self.layers {
-                    matmul(c, w, w, &a[..c * w], wl, &mut b[..c * w]);
+                    gemm_row_major(c, w, w, &a[..c * w], w, wl, &mut b[..c * w]);
                     bias_relu(&mut b[..c * w], bl);
                     std::mem::swap(a, b);
                 }
@@ -67,35 +68,5 @@ fn bias_relu(x: &mut [f32], bias: &[f32]) {
         for (v, b) in row.iter_mut().zip(bias) {
             *v = (*v + b).max(0.0);
         }
-    }
-}
-
-/// `c = a · b` for row-major `a [m×k]`, `b [k×n]`, `c [m×n]`, on the calling thread.
-fn matmul(m: usize, n: usize, k: usize, a: &[f32], b: &[f32], c: &mut [f32]) {
-    assert!(a.len() >= m * k && b.len() >= k * n && c.len() >= m * n, "matmul: buffer sizes");
-    // SAFETY: the three buffers hold at least m·k, k·n and m·n elements (checked above) and
-    // the strides describe dense row-major matrices inside them.
-    unsafe {
-        gemm::gemm(
-            m,
-            n,
-            k,
-            c.as_mut_ptr(),
-            1,
-            n as isize,
-            false,
-            a.as_ptr(),
-            1,
-            k as isize,
-            b.as_ptr(),
-            1,
-            n as isize,
-            0.0f32,
-            1.0f32,
-            false,
-            false,
-            false,
-            gemm::Parallelism::None,
-        );
     }
 }

@@ -120,6 +120,7 @@ pub fn run(args: Args) -> Result<()> {
         cfg.clone(),
         &args.out,
         budget,
+        planned_step.map(|_| u64::MAX),
         &TrainOptions { progress: !args.quiet, ..TrainOptions::default() },
     )
     .with_context(|| format!("training into {}", args.out.display()))?;

@@ -529,6 +529,8 @@ fn run_one(
         cfg.clone(),
         &dir,
         Some(p.budget_seconds),
+        // A planned length follows the measured rate (never past --smoke's cap); a fixed one stays.
+        if p.iterations.is_some() { None } else { Some(p.max_iterations.unwrap_or(u64::MAX)) },
         &TrainOptions { progress: !quiet, ..TrainOptions::default() },
     )
     .with_context(|| format!("training {}", dir.display()))?;
