@@ -152,27 +152,15 @@ impl Adam {
         for (_, var) in &self.params {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
             total += match var.device() {
-                Device::Cpu => {
-                    let g = g.contiguous()?;
-                    let (guard, layout) = g.storage_and_layout();
-                    let gs: &[f32] = match &*guard {
-                        Storage::Cpu(cs) => {
-                            let all = cs.as_slice::<f32>()?;
-                            let (s, e) = layout
-                                .contiguous_offsets()
-                                .ok_or_else(|| ModelError::Invalid("gradient not contiguous".into()))?;
-                            &all[s..e]
-                        }
-                        _ => return Err(ModelError::Invalid("CPU parameter with a non-CPU gradient".into())),
-                    };
+                Device::Cpu => with_cpu_grad(g, |gs| {
                     let partial = |c: &[f32]| c.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>();
-                    if gs.len() >= 2 * CHUNK {
+                    Ok(if gs.len() >= 2 * CHUNK {
                         let parts: Vec<f64> = gs.par_chunks(CHUNK).map(partial).collect();
                         parts.iter().sum::<f64>()
                     } else {
                         partial(gs)
-                    }
-                }
+                    })
+                })?,
                 _ => g.to_dtype(candle_core::DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?,
             };
         }
@@ -189,31 +177,21 @@ impl Adam {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
             match mom {
                 Moments::Cpu(m, v) => {
-                    let g = g.contiguous()?;
-                    let (guard, layout) = g.storage_and_layout();
-                    let gs: &[f32] = match &*guard {
-                        Storage::Cpu(cs) => {
-                            let all = cs.as_slice::<f32>()?;
-                            let (s, e) = layout
-                                .contiguous_offsets()
-                                .ok_or_else(|| ModelError::Invalid("gradient not contiguous".into()))?;
-                            &all[s..e]
-                        }
-                        _ => return Err(ModelError::Invalid("CPU parameter with a non-CPU gradient".into())),
-                    };
-                    let op = FusedStep {
-                        grad: gs,
-                        m: RefCell::new(&mut m[..]),
-                        v: RefCell::new(&mut v[..]),
-                        lr: lr as f32,
-                        beta1: self.cfg.beta1 as f32,
-                        beta2: self.cfg.beta2 as f32,
-                        eps: self.cfg.eps as f32,
-                        bc1: bc1 as f32,
-                        bc2_sqrt: bc2.sqrt() as f32,
-                        gscale: scale as f32,
-                    };
-                    var.as_tensor().inplace_op1(&op)?;
+                    with_cpu_grad(g, |gs| {
+                        let op = FusedStep {
+                            grad: gs,
+                            m: RefCell::new(&mut m[..]),
+                            v: RefCell::new(&mut v[..]),
+                            lr: lr as f32,
+                            beta1: self.cfg.beta1 as f32,
+                            beta2: self.cfg.beta2 as f32,
+                            eps: self.cfg.eps as f32,
+                            bc1: bc1 as f32,
+                            bc2_sqrt: bc2.sqrt() as f32,
+                            gscale: scale as f32,
+                        };
+                        Ok(var.as_tensor().inplace_op1(&op)?)
+                    })?;
                 }
                 Moments::Device(m, v) => {
                     let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
@@ -285,6 +263,21 @@ impl Adam {
         self.moments = new;
         self.step = step;
         Ok(())
+    }
+}
+
+/// Runs `f` on a CPU gradient's f32 values as one slice (borrowed from its storage).
+fn with_cpu_grad<R>(g: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
+    let g = g.contiguous()?;
+    let (guard, layout) = g.storage_and_layout();
+    match &*guard {
+        Storage::Cpu(cs) => {
+            let all = cs.as_slice::<f32>()?;
+            let (s, e) =
+                layout.contiguous_offsets().ok_or_else(|| ModelError::Invalid("gradient not contiguous".into()))?;
+            f(&all[s..e])
+        }
+        _ => Err(ModelError::Invalid("CPU parameter with a non-CPU gradient".into())),
     }
 }
 
