@@ -21,7 +21,7 @@ use std::cell::RefCell;
 use std::collections::HashMap;
 
 use candle_core::backprop::GradStore;
-use candle_core::{CpuStorage, Device, InplaceOp1, Layout, Result as CResult, Storage, Tensor, Var};
+use candle_core::{CpuStorage, Device, InplaceOp1, Layout, Result as CResult, Tensor, Var};
 use rayon::prelude::*;
 
 use crate::error::{ModelError, Result};
@@ -152,7 +152,7 @@ impl Adam {
         for (_, var) in &self.params {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
             total += match var.device() {
-                Device::Cpu => with_cpu_grad(g, |gs| {
+                Device::Cpu => crate::ops::conv::with_slice::<f32, _>(g, "adam", |gs| {
                     let partial = |c: &[f32]| c.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>();
                     Ok(if gs.len() >= 2 * CHUNK {
                         let parts: Vec<f64> = gs.par_chunks(CHUNK).map(partial).collect();
@@ -177,7 +177,7 @@ impl Adam {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
             match mom {
                 Moments::Cpu(m, v) => {
-                    with_cpu_grad(g, |gs| {
+                    crate::ops::conv::with_slice::<f32, _>(g, "adam", |gs| {
                         let op = FusedStep {
                             grad: gs,
                             m: RefCell::new(&mut m[..]),
@@ -190,7 +190,7 @@ impl Adam {
                             bc2_sqrt: bc2.sqrt() as f32,
                             gscale: scale as f32,
                         };
-                        Ok(var.as_tensor().inplace_op1(&op)?)
+                        var.as_tensor().inplace_op1(&op)
                     })?;
                 }
                 Moments::Device(m, v) => {
@@ -263,21 +263,6 @@ impl Adam {
         self.moments = new;
         self.step = step;
         Ok(())
-    }
-}
-
-/// Runs `f` on a CPU gradient's f32 values as one slice (borrowed from its storage).
-fn with_cpu_grad<R>(g: &Tensor, f: impl FnOnce(&[f32]) -> Result<R>) -> Result<R> {
-    let g = g.contiguous()?;
-    let (guard, layout) = g.storage_and_layout();
-    match &*guard {
-        Storage::Cpu(cs) => {
-            let all = cs.as_slice::<f32>()?;
-            let (s, e) =
-                layout.contiguous_offsets().ok_or_else(|| ModelError::Invalid("gradient not contiguous".into()))?;
-            f(&all[s..e])
-        }
-        _ => Err(ModelError::Invalid("CPU parameter with a non-CPU gradient".into())),
     }
 }
 

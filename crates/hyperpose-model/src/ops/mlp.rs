@@ -22,9 +22,10 @@
 
 use std::sync::Mutex;
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result as CResult, Shape, Storage, Tensor, WithDType};
+use candle_core::{CpuStorage, CustomOp3, Layout, Result as CResult, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
+use super::conv::{cpu_slice, with_slice};
 use super::profile;
 
 /// Queries per chunk: the `[C×H]` hidden buffer (256 × 256 floats, 256 KB) stays in L2.
@@ -60,23 +61,6 @@ struct GeneratedMlpOp {
     h: usize,
     /// `[B, Q, H]` bytes, 1 where the hidden pre-activation is positive.
     mask: Mutex<Option<Vec<u8>>>,
-}
-
-/// The contiguous slice of a tensor's CPU storage.
-fn cpu_slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout) -> CResult<&'a [T]> {
-    let (a, z) =
-        l.contiguous_offsets().ok_or_else(|| candle_core::Error::Msg("fused op: non-contiguous input".into()))?;
-    Ok(&s.as_slice::<T>()?[a..z])
-}
-
-/// Runs `f` on the contiguous CPU data of `t`.
-fn with_slice<T: WithDType, R>(t: &Tensor, f: impl FnOnce(&[T]) -> CResult<R>) -> CResult<R> {
-    let t = t.contiguous()?;
-    let (s, l) = t.storage_and_layout();
-    match &*s {
-        Storage::Cpu(c) => f(cpu_slice::<T>(c, l)?),
-        _ => candle_core::bail!("fused op: tensor is not on the CPU"),
-    }
 }
 
 /// `c [m×n] (+)= a · b` with explicit (row, column) strides (`c`'s columns are adjacent),
@@ -348,12 +332,16 @@ impl CustomOp3 for GeneratedMlpOp {
         let _g = profile::scope("head.fwd");
         let shape = Shape::from((self.b, self.q));
         let out = match s1 {
-            CpuStorage::F32(_) => {
-                CpuStorage::F32(self.forward::<f32>(cpu_slice(s1, l1)?, cpu_slice(s2, l2)?, cpu_slice(s3, l3)?))
-            }
-            CpuStorage::F64(_) => {
-                CpuStorage::F64(self.forward::<f64>(cpu_slice(s1, l1)?, cpu_slice(s2, l2)?, cpu_slice(s3, l3)?))
-            }
+            CpuStorage::F32(_) => CpuStorage::F32(self.forward::<f32>(
+                cpu_slice(s1, l1, self.name())?,
+                cpu_slice(s2, l2, self.name())?,
+                cpu_slice(s3, l3, self.name())?,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64(self.forward::<f64>(
+                cpu_slice(s1, l1, self.name())?,
+                cpu_slice(s2, l2, self.name())?,
+                cpu_slice(s3, l3, self.name())?,
+            )),
             _ => candle_core::bail!("fused generated MLP: f32 or f64 only"),
         };
         Ok((out, shape))
@@ -380,9 +368,11 @@ impl CustomOp3 for GeneratedMlpOp {
             grad: &Tensor,
             mask: &[u8],
         ) -> CResult<(Vec<T>, Vec<T>)> {
-            with_slice::<T, _>(w1, |w1| {
-                with_slice::<T, _>(rest, |rest| {
-                    with_slice::<T, _>(emb, |emb| with_slice::<T, _>(grad, |g| Ok(op.backward(w1, rest, emb, g, mask))))
+            with_slice::<T, _>(w1, "fused op backward", |w1| {
+                with_slice::<T, _>(rest, "fused op backward", |rest| {
+                    with_slice::<T, _>(emb, "fused op backward", |emb| {
+                        with_slice::<T, _>(grad, "fused op backward", |g| Ok(op.backward(w1, rest, emb, g, mask)))
+                    })
                 })
             })
         }
@@ -578,12 +568,16 @@ impl CustomOp3 for LinearOp {
         let _g = profile::scope("head.linear.fwd");
         let shape = Shape::from((self.b, self.n));
         let out = match s1 {
-            CpuStorage::F32(_) => {
-                CpuStorage::F32(self.forward::<f32>(cpu_slice(s1, l1)?, cpu_slice(s2, l2)?, cpu_slice(s3, l3)?))
-            }
-            CpuStorage::F64(_) => {
-                CpuStorage::F64(self.forward::<f64>(cpu_slice(s1, l1)?, cpu_slice(s2, l2)?, cpu_slice(s3, l3)?))
-            }
+            CpuStorage::F32(_) => CpuStorage::F32(self.forward::<f32>(
+                cpu_slice(s1, l1, self.name())?,
+                cpu_slice(s2, l2, self.name())?,
+                cpu_slice(s3, l3, self.name())?,
+            )),
+            CpuStorage::F64(_) => CpuStorage::F64(self.forward::<f64>(
+                cpu_slice(s1, l1, self.name())?,
+                cpu_slice(s2, l2, self.name())?,
+                cpu_slice(s3, l3, self.name())?,
+            )),
             _ => candle_core::bail!("fused linear: f32 or f64 only"),
         };
         Ok((out, shape))
@@ -606,8 +600,10 @@ impl CustomOp3 for LinearOp {
             grad: &Tensor,
             want_dx: bool,
         ) -> CResult<LinearGrads<T>> {
-            with_slice::<T, _>(x, |x| {
-                with_slice::<T, _>(w, |w| with_slice::<T, _>(grad, |g| Ok(op.backward(x, w, g, want_dx))))
+            with_slice::<T, _>(x, "fused op backward", |x| {
+                with_slice::<T, _>(w, "fused op backward", |w| {
+                    with_slice::<T, _>(grad, "fused op backward", |g| Ok(op.backward(x, w, g, want_dx)))
+                })
             })
         }
         let dev = w.device();
