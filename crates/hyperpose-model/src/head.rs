@@ -119,9 +119,10 @@ impl GeneratedMlp {
     }
 
     /// [`GeneratedMlp::logits`] with the fused CPU op ([`crate::ops::mlp`]) where `kernels`
-    /// allows it for `emb` and the embedding is a constant; candle's ops otherwise.
+    /// allows it for `emb` (a learned embedding gets its gradient from the op too); candle's
+    /// ops otherwise.
     pub fn logits_with(&self, emb: &Tensor, kernels: Kernels) -> CResult<Tensor> {
-        if crate::ops::fused(kernels, emb) && crate::ops::fused(kernels, &self.w1) && !emb.track_op() {
+        if crate::ops::fused(kernels, emb) && crate::ops::fused(kernels, &self.w1) {
             let rest = Tensor::cat(&[&self.b1, &self.w2, &self.b2], 1)?;
             return crate::ops::mlp::generated_mlp_logits(&self.w1, &rest, emb);
         }
@@ -241,6 +242,17 @@ impl Head {
                 Some(mlp) => mlp.logits_with(emb, self.kernels),
                 None => unreachable!("a hypernetwork head always generates an MLP"),
             },
+            HeadInner::Ipdf { feat, rot, layers, out } if crate::ops::fused(self.kernels, emb) => {
+                use crate::ops::dense::dense;
+                let b = features.dim(0)?;
+                // The image term is the first layer's per-image bias.
+                let first = feat.forward(features)?.broadcast_add(&rot.bias)?;
+                let mut x = dense(emb, &rot.weight, &first, true)?;
+                for l in layers {
+                    x = dense(&x, &l.weight, &l.bias.unsqueeze(0)?.broadcast_as((b, l.bias.dim(0)?))?, true)?;
+                }
+                dense(&x, &out.weight, &out.bias.unsqueeze(0)?.broadcast_as((b, 1))?, false)?.squeeze(2)
+            }
             HeadInner::Ipdf { feat, rot, layers, out } => {
                 let f = feat.forward(features)?.unsqueeze(1)?;
                 let mut x = rot.forward(emb)?.broadcast_add(&f)?.relu()?;

@@ -44,6 +44,7 @@ use crate::checkpoint::{
 use crate::config::{DataFormat, QueryMode, TrainConfig};
 use crate::error::{ModelError, Result};
 use crate::model::Model;
+use crate::ops::profile;
 use crate::params::read_safetensors;
 
 /// How a training call reports progress and when it stops.
@@ -266,20 +267,23 @@ impl Trainer {
     /// One iteration on `batch`; returns the loss (before the update).
     pub fn train_step(&mut self, batch: &Batch) -> Result<f64> {
         let q = self.grid.as_ref().map_or(self.cfg.queries, Vec::len);
-        let mut queries = Vec::with_capacity(batch.batch_size * q);
-        for (b, gt) in batch.rotations.iter().enumerate() {
-            queries.extend(make_queries(self.cfg.seed, self.step, b, q, gt, self.grid.as_deref()));
-        }
+        let queries = profile::time("step.queries", || {
+            let mut queries = Vec::with_capacity(batch.batch_size * q);
+            for (b, gt) in batch.rotations.iter().enumerate() {
+                queries.extend(make_queries(self.cfg.seed, self.step, b, q, gt, self.grid.as_deref()));
+            }
+            queries
+        });
         let images = self.model.images_tensor(&batch.images, batch.batch_size, batch.height, batch.width)?;
-        let loss = self.model.loss(&images, &queries)?;
+        let loss = profile::time("step.forward", || self.model.loss(&images, &queries))?;
         let value = loss.to_scalar::<f32>()? as f64;
         let iteration = self.step + 1;
         if !value.is_finite() {
             return Err(ModelError::Invalid(format!("the loss became {value} at step {iteration}")));
         }
-        let grads = loss.backward()?;
+        let grads = profile::time("step.backward", || loss.backward())?;
         // One pass over the gradients serves both the fault check and clipping.
-        let norm = self.adam.grad_norm(&grads)?;
+        let norm = profile::time("step.grad_norm", || self.adam.grad_norm(&grads))?;
         if !norm.is_finite() {
             return Err(ModelError::Invalid(format!(
                 "the gradient norm became {norm} at step {iteration} (loss {value:.6})"
@@ -290,7 +294,7 @@ impl Trainer {
             _ => 1.0,
         };
         let lr = self.cfg.lr_at(self.step);
-        self.adam.step_scaled(&grads, lr, scale)?;
+        profile::time("step.adam", || self.adam.step_scaled(&grads, lr, scale))?;
         self.step += 1;
         Ok(value)
     }
@@ -351,13 +355,12 @@ impl Trainer {
             .open(&metrics_path)
             .map_err(|e| ModelError::io(&metrics_path, e))?;
         let progress = Progress::new(opts.progress, self.step, self.cfg.iterations);
-        let mut loader = open_loader(&self.cfg, self.step)?;
+        let mut loader = profile::time("run.open_loader", || open_loader(&self.cfg, self.step))?;
         let eval_set = if self.cfg.eval_every > 0 { Some(EvalSet::new(&self.cfg)?) } else { None };
         let mut last_checkpoint = CheckpointState::read(run_dir).ok().map(|s| s.step);
         let mut interrupted = false;
         while self.step < end {
-            let batch = loader
-                .next()
+            let batch = profile::time("run.data_wait", || loader.next())
                 .ok_or_else(|| ModelError::Data("the data loader stopped".into()))?
                 .map_err(|e| ModelError::Data(e.to_string()))?;
             let lr = self.cfg.lr_at(self.step);
@@ -372,7 +375,7 @@ impl Trainer {
                 )),
                 other => other,
             };
-            let loss = self.train_step(&batch).map_err(|e| fault(e, last_checkpoint))?;
+            let loss = profile::time("run.step", || self.train_step(&batch)).map_err(|e| fault(e, last_checkpoint))?;
             self.seconds = seconds0 + start.elapsed().as_secs_f64();
             losses.push(loss);
             self.log_acc.0 += loss;
@@ -394,6 +397,7 @@ impl Trainer {
             // Read once per iteration: a signal during the step or checkpoint waits for it.
             interrupted = STOP.load(Ordering::SeqCst) != 0 && self.step < end;
             if (every > 0 && self.step % every == 0) || self.step == end || interrupted {
+                let _g = profile::scope("run.checkpoint");
                 metrics.flush().map_err(|e| ModelError::io(&metrics_path, e))?;
                 self.checkpoint_with(run_dir, self.log_acc.0, self.log_acc.1).map_err(|e| fault(e, last_checkpoint))?;
                 last_checkpoint = Some(self.step);

@@ -210,3 +210,84 @@ fn prepared_image_gives_the_same_logits_as_the_plain_entry_points() {
         assert!(model.prepared_logits_on_grid(&prepared, &grid, &rot[1..]).is_err());
     }
 }
+
+/// A learned SIREN embedding trains on the fused generated-MLP op: the same loss and the same
+/// gradients (SIREN weights included) as candle's ops.
+#[test]
+fn siren_head_gradients_match_on_the_fused_op() {
+    let queries: Vec<[f32; 9]> =
+        so3_grid::uniform_rotations(5, 2 * 300).iter().map(so3_grid::to_row_major_f32).collect();
+    let features = Tensor::from_vec(
+        (0..2 * 512).map(|i| (i * 37 % 101) as f32 / 50.0 - 1.0).collect::<Vec<f32>>(),
+        (2, 512),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let grads = |kernels: hyperpose_model::Kernels| {
+        let cfg = ModelConfig {
+            kernels,
+            ..small(HeadConfig::Hyper { hidden: 32 }, EmbeddingConfig::Siren { features: 24, omega_0: 30.0, bias: 1.0 })
+        };
+        let model = Model::new(&cfg, &Device::Cpu, 3).unwrap();
+        let l = model.logits(&features, &queries).unwrap();
+        let w: Vec<f32> = (0..2 * 300).map(|i| ((i * 13 % 29) as f32 / 14.0) - 1.0).collect();
+        let loss = (l * Tensor::from_vec(w, (2, 300), &Device::Cpu).unwrap()).unwrap().sum_all().unwrap();
+        let g = loss.backward().unwrap();
+        let get = |name: &str| -> Vec<f32> {
+            let (_, p) = model.params().iter().find(|(n, _)| n.as_str() == name).unwrap();
+            g.get(p.var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap()
+        };
+        (loss.to_scalar::<f32>().unwrap(), get("embedding.siren.weight"), get("embedding.siren.bias"))
+    };
+    let (lf, wf, bf) = grads(hyperpose_model::Kernels::Fused);
+    let (lc, wc, bc) = grads(hyperpose_model::Kernels::Candle);
+    assert!((lf - lc).abs() <= 1e-4 * lc.abs().max(1.0), "loss {lf} (fused) vs {lc} (candle)");
+    for (name, f, c) in [("weight", &wf, &wc), ("bias", &bf, &bc)] {
+        let scale = c.iter().fold(1e-12f32, |m, v| m.max(v.abs()));
+        let worst = f.iter().zip(c).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max) / scale;
+        assert!(scale > 1e-6 && worst < 1e-4, "SIREN {name} gradient: relative difference {worst:e} (scale {scale:e})");
+    }
+}
+
+/// The IPDF head trains on the fused dense op: the same logits and the same gradient for
+/// every head parameter as candle's ops.
+#[test]
+fn ipdf_head_gradients_match_on_the_fused_op() {
+    let queries: Vec<[f32; 9]> =
+        so3_grid::uniform_rotations(6, 3 * 300).iter().map(so3_grid::to_row_major_f32).collect();
+    let features = Tensor::from_vec(
+        (0..3 * 512).map(|i| (i * 41 % 103) as f32 / 51.0 - 1.0).collect::<Vec<f32>>(),
+        (3, 512),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let run = |kernels: hyperpose_model::Kernels| {
+        let cfg =
+            ModelConfig { kernels, ..small(HeadConfig::Ipdf { width: 48, layers: 3 }, EmbeddingConfig::default()) };
+        let model = Model::new(&cfg, &Device::Cpu, 4).unwrap();
+        let l = model.logits(&features, &queries).unwrap();
+        let logits: Vec<f32> = l.flatten_all().unwrap().to_vec1().unwrap();
+        let w: Vec<f32> = (0..3 * 300).map(|i| ((i * 7 % 31) as f32 / 15.0) - 1.0).collect();
+        let g =
+            (l * Tensor::from_vec(w, (3, 300), &Device::Cpu).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
+        let grads: Vec<(String, Vec<f32>)> = model
+            .params()
+            .iter()
+            .filter(|(n, _)| n.starts_with("head."))
+            .map(|(n, p)| (n.clone(), g.get(p.var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap()))
+            .collect();
+        (logits, grads)
+    };
+    let (lf, gf) = run(hyperpose_model::Kernels::Fused);
+    let (lc, gc) = run(hyperpose_model::Kernels::Candle);
+    let rel = |a: &[f32], b: &[f32]| {
+        let scale = b.iter().fold(1e-12f32, |m, v| m.max(v.abs()));
+        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f32, f32::max) / scale
+    };
+    assert!(rel(&lf, &lc) < 1e-5, "logits differ by {:e}", rel(&lf, &lc));
+    assert_eq!(gf.len(), gc.len());
+    assert!(gf.len() >= 8, "every head layer has a weight and a bias: {}", gf.len());
+    for ((n, f), (_, c)) in gf.iter().zip(&gc) {
+        assert!(rel(f, c) < 1e-4, "{n}: gradients differ by {:e}", rel(f, c));
+    }
+}

@@ -143,12 +143,62 @@ fn gradients_match_finite_differences_f64() {
     }
 }
 
+/// A tracked (learned) embedding gets its gradient from the op: against candle's autograd
+/// (f32) and against finite differences (f64), with constant embeddings still getting none.
 #[test]
-fn rejects_tracked_embedding_and_bad_shapes() {
-    let c = case(2, 7, 3, 4, DType::F32, 7);
+fn tracked_embedding_gets_the_right_gradient() {
+    for (i, &(b, q, e, h)) in SIZES.iter().enumerate() {
+        let c = case(b, q, e, h, DType::F32, 500 + 10 * i as u64);
+        let grads = |fused: bool| {
+            let w1 = Var::from_tensor(&c.w1).unwrap();
+            let rest = Var::from_tensor(&c.rest).unwrap();
+            let emb = Var::from_tensor(&c.emb).unwrap();
+            let l = if fused {
+                generated_mlp_logits(w1.as_tensor(), rest.as_tensor(), emb.as_tensor()).unwrap()
+            } else {
+                reference(w1.as_tensor(), rest.as_tensor(), emb.as_tensor(), c.h)
+            };
+            let g = (l * &c.c).unwrap().sum_all().unwrap().backward().unwrap();
+            (flat(g.get(emb.as_tensor()).unwrap()), flat(g.get(w1.as_tensor()).unwrap()))
+        };
+        let (fe, fw1) = grads(true);
+        let (re, rw1) = grads(false);
+        let (ee, e1) = (rel_err(&fe, &re, 1e-3), rel_err(&fw1, &rw1, 1e-3));
+        assert!(ee < 1e-5 && e1 < 1e-5, "B={b} Q={q} E={e} H={h}: d emb error {ee:e}, dW1 error {e1:e}");
+    }
+    // f64 finite differences on a sample of embedding entries, off the chunk size.
+    let (b, q, e, h) = (2, CHUNK + 57, 9, 40);
+    let c = case(b, q, e, h, DType::F64, 77);
+    let loss = |emb: &Tensor| -> f64 {
+        let l = generated_mlp_logits(&c.w1, &c.rest, emb).unwrap();
+        (l * &c.c).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap()
+    };
     let emb = Var::from_tensor(&c.emb).unwrap();
-    let err = generated_mlp_logits(&c.w1, &c.rest, emb.as_tensor()).unwrap_err().to_string();
-    assert!(err.contains("constant"), "{err}");
+    let l = generated_mlp_logits(&c.w1, &c.rest, emb.as_tensor()).unwrap();
+    let g = (l * &c.c).unwrap().sum_all().unwrap().backward().unwrap();
+    let analytic = flat(g.get(emb.as_tensor()).unwrap());
+    let base = flat(&c.emb);
+    assert!(analytic.iter().any(|v| v.abs() > 1e-3), "the embedding gradient is not all zero");
+    for k in (0..base.len()).step_by(base.len() / 97) {
+        let at = |d: f64| {
+            let mut v = base.clone();
+            v[k] += d;
+            loss(&Tensor::from_vec(v, (b, q, e), &Device::Cpu).unwrap())
+        };
+        let eps = 1e-6;
+        let fd = (at(eps) - at(-eps)) / (2.0 * eps);
+        assert!((fd - analytic[k]).abs() < 1e-6 * (1.0 + fd.abs()), "d emb[{k}]: analytic {} vs {fd}", analytic[k]);
+    }
+    // A constant embedding: no gradient for it, and the parameters' gradients unchanged.
+    let w1 = Var::from_tensor(&c.w1).unwrap();
+    let l = generated_mlp_logits(w1.as_tensor(), &c.rest, &c.emb).unwrap();
+    let g = (l * &c.c).unwrap().sum_all().unwrap().backward().unwrap();
+    assert!(g.get(&c.emb).is_none());
+}
+
+#[test]
+fn rejects_bad_shapes() {
+    let c = case(2, 7, 3, 4, DType::F32, 7);
     let short = c.rest.narrow(1, 0, 8).unwrap();
     let err = generated_mlp_logits(&c.w1, &short, &c.emb).unwrap_err().to_string();
     assert!(err.contains("do not fit"), "{err}");
@@ -222,4 +272,102 @@ fn linear_matches_candle_and_finite_differences() {
     let w = Tensor::zeros((4, 5), DType::F32, &dev).unwrap();
     let err = linear(&x, &w, &Tensor::zeros(4, DType::F32, &dev).unwrap()).unwrap_err().to_string();
     assert!(err.contains("do not fit"), "{err}");
+}
+
+/// candle's reference for [`dense`]: `act(x wᵀ + bias_b)`.
+fn dense_reference(x: &Tensor, w: &Tensor, bias: &Tensor, relu: bool) -> Tensor {
+    let (b, _, i) = x.dims3().unwrap();
+    let wt = w.t().unwrap().unsqueeze(0).unwrap().broadcast_as((b, i, w.dim(0).unwrap())).unwrap();
+    let z = x.matmul(&wt.contiguous().unwrap()).unwrap().broadcast_add(&bias.unsqueeze(1).unwrap()).unwrap();
+    if relu {
+        z.relu().unwrap()
+    } else {
+        z
+    }
+}
+
+/// The fused IPDF layer: values and every gradient (input, weight, per-image bias) against
+/// candle's ops (f32) and finite differences (f64), with and without the ReLU, sizes on and
+/// off the chunk.
+#[test]
+fn dense_matches_candle_and_finite_differences() {
+    use hyperpose_model::ops::dense::{dense, ROWS};
+    let dev = Device::Cpu;
+    for (k, &(b, q, i, o, relu)) in
+        [(1, 1, 1, 1, true), (2, 7, 5, 3, false), (3, ROWS + 9, 24, 40, true), (2, 2 * ROWS, 64, 1, false)]
+            .iter()
+            .enumerate()
+    {
+        let seed = 900 + 10 * k as u64;
+        let t =
+            |v: Vec<f64>, shape: &[usize], dt: DType| Tensor::from_vec(v, shape, &dev).unwrap().to_dtype(dt).unwrap();
+        let make = |dt: DType| {
+            (
+                t(values(b * q * i, seed, 1.0), &[b, q, i], dt),
+                t(values(o * i, seed + 1, (3.0 / i as f64).sqrt()), &[o, i], dt),
+                t(values(b * o, seed + 2, 0.3), &[b, o], dt),
+                t(values(b * q * o, seed + 3, 1.0), &[b, q, o], dt),
+            )
+        };
+        let (x, w, bias, c) = make(DType::F32);
+        let run = |fused: bool| {
+            let (xv, wv, bv) =
+                (Var::from_tensor(&x).unwrap(), Var::from_tensor(&w).unwrap(), Var::from_tensor(&bias).unwrap());
+            let y = if fused {
+                dense(xv.as_tensor(), wv.as_tensor(), bv.as_tensor(), relu).unwrap()
+            } else {
+                dense_reference(xv.as_tensor(), wv.as_tensor(), bv.as_tensor(), relu)
+            };
+            let g = (&y * &c).unwrap().sum_all().unwrap().backward().unwrap();
+            let gs = [&xv, &wv, &bv].map(|v| flat(g.get(v.as_tensor()).unwrap()));
+            (flat(&y), gs)
+        };
+        let (yf, gf) = run(true);
+        let (yr, gr) = run(false);
+        let ey = rel_err(&yf, &yr, 1e-3);
+        assert!(ey < 1e-5, "B={b} Q={q} I={i} O={o} relu={relu}: values differ by {ey:e}");
+        for (name, f, r) in [("x", &gf[0], &gr[0]), ("w", &gf[1], &gr[1]), ("bias", &gf[2], &gr[2])] {
+            let e = rel_err(f, r, 1e-3);
+            assert!(e < 1e-5, "B={b} Q={q} I={i} O={o} relu={relu}: d{name} differs by {e:e}");
+        }
+        // f64 finite differences on a sample of every input's entries.
+        let (x, w, bias, c) = make(DType::F64);
+        let loss = |x: &Tensor, w: &Tensor, bias: &Tensor| -> f64 {
+            (dense(x, w, bias, relu).unwrap() * &c).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap()
+        };
+        let vars = [&x, &w, &bias].map(|t| Var::from_tensor(t).unwrap());
+        let y = dense(vars[0].as_tensor(), vars[1].as_tensor(), vars[2].as_tensor(), relu).unwrap();
+        let g = (y * &c).unwrap().sum_all().unwrap().backward().unwrap();
+        for (which, var) in vars.iter().enumerate() {
+            let analytic = flat(g.get(var.as_tensor()).unwrap());
+            let base = flat(var.as_tensor());
+            let shape = var.as_tensor().shape().clone();
+            for e in (0..base.len()).step_by((base.len() / 40).max(1)) {
+                let at = |d: f64| {
+                    let mut v = base.clone();
+                    v[e] += d;
+                    let p = Tensor::from_vec(v, &shape, &dev).unwrap();
+                    match which {
+                        0 => loss(&p, &w, &bias),
+                        1 => loss(&x, &p, &bias),
+                        _ => loss(&x, &w, &p),
+                    }
+                };
+                let fd = (at(1e-6) - at(-1e-6)) / 2e-6;
+                assert!(
+                    (fd - analytic[e]).abs() < 1e-5 * (1.0 + fd.abs()),
+                    "B={b} Q={q} relu={relu} input {which} [{e}]: analytic {} vs finite difference {fd}",
+                    analytic[e]
+                );
+            }
+        }
+    }
+    // A constant input gets no gradient; bad shapes are refused with the shapes named.
+    let x = Tensor::ones((2, 3, 4), DType::F32, &dev).unwrap();
+    let w = Var::ones((5, 4), DType::F32, &dev).unwrap();
+    let bias = Tensor::zeros((2, 5), DType::F32, &dev).unwrap();
+    let g = dense(&x, w.as_tensor(), &bias, true).unwrap().sum_all().unwrap().backward().unwrap();
+    assert!(g.get(&x).is_none() && g.get(w.as_tensor()).is_some());
+    let err = dense(&x, w.as_tensor(), &Tensor::zeros((1, 5), DType::F32, &dev).unwrap(), true).unwrap_err();
+    assert!(err.to_string().contains("do not fit"), "{err}");
 }

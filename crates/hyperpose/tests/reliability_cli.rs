@@ -338,3 +338,27 @@ fn bad_flags_and_files_fail_before_writing_anything() {
     assert_eq!(std::fs::read_dir(&junk).unwrap().count(), 1, "a failed resume wrote into the folder");
     std::fs::remove_dir_all(root).unwrap();
 }
+
+/// `train --profile` times the parts of each iteration and prints one JSON line per region:
+/// the whole step, its phases and the fused ops inside, with call counts per iteration.
+#[test]
+fn train_profile_prints_the_regions_of_each_step() {
+    let root = scratch("profile");
+    let cfg = config(&root, 3, "");
+    let o = train_new(&cfg, &root.join("run")).arg("--profile").output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let lines: Vec<serde_json::Value> =
+        stderr(&o).lines().filter_map(|l| serde_json::from_str::<serde_json::Value>(l).ok()).collect();
+    let region = |name: &str| {
+        lines.iter().find(|v| v["region"] == name).unwrap_or_else(|| panic!("no region {name} in {lines:?}"))
+    };
+    for name in ["run.step", "step.forward", "step.backward", "step.adam", "run.checkpoint", "conv.fwd"] {
+        let r = region(name);
+        assert!(r["seconds"].as_f64().unwrap() > 0.0, "{name}: {r}");
+    }
+    assert_eq!(region("run.step")["calls"], 3);
+    // Nested regions take no more time than the step that holds them.
+    let step = region("run.step")["seconds"].as_f64().unwrap();
+    assert!(region("step.backward")["seconds"].as_f64().unwrap() <= step);
+    let _ = std::fs::remove_dir_all(&root);
+}

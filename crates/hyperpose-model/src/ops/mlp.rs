@@ -17,8 +17,9 @@
 //! - `∂w2_j = Σ_q g_q relu(z_qj) = Σ_e W1_ej A_ej + b1_j A_Ej` (expanding `z_qj`);
 //! - `∂b2 = Σ_q g_q`.
 //!
-//! The embedding gets no gradient; [`generated_mlp_logits`] refuses a tracked embedding (the
-//! learned SIREN one) so that such a model takes the candle path instead.
+//! A constant embedding (positional, Gaussian, Wigner-D) gets no gradient. A tracked one (the
+//! learned SIREN layer) gets `∂x_q = (g_q w2 ⊙ M_q) W1ᵀ`, one more gemm of the forward's size
+//! per chunk, so SIREN models train on this op too.
 
 use std::sync::Mutex;
 
@@ -32,12 +33,9 @@ use super::profile;
 pub const CHUNK: usize = 256;
 
 /// Logits `[B, Q]` of the generated MLPs `w1 [B, E, H]`, `rest = [b1 | w2 | b2]`
-/// (`[B, 2H+1]`) on embedded queries `emb [B, Q, E]` (a constant), f32 or f64 on the CPU.
-/// Gradients flow to `w1` and `rest`.
+/// (`[B, 2H+1]`) on embedded queries `emb [B, Q, E]`, f32 or f64 on the CPU. Gradients flow
+/// to `w1` and `rest`, and to `emb` when it is tracked (a learned embedding).
 pub fn generated_mlp_logits(w1: &Tensor, rest: &Tensor, emb: &Tensor) -> CResult<Tensor> {
-    if emb.track_op() {
-        candle_core::bail!("fused generated MLP: the embedding must be a constant (it gets no gradient)");
-    }
     let (b, e, h) = w1.dims3()?;
     let (rb, rn) = rest.dims2()?;
     let (eb, q, ee) = emb.dims3()?;
@@ -69,7 +67,7 @@ struct GeneratedMlpOp {
 /// # Safety
 /// The pointers with their strides must cover `m×k`, `k×n` and `m×n` matrices.
 #[allow(clippy::too_many_arguments)]
-unsafe fn gemm_strided<T: Copy + 'static>(
+pub(crate) unsafe fn gemm_strided<T: Copy + 'static>(
     m: usize,
     n: usize,
     k: usize,
@@ -313,6 +311,51 @@ impl GeneratedMlpOp {
         });
         (dw1, drest)
     }
+
+    /// Gradient of a tracked embedding (`[B·Q·E]`): per chunk, `G = g ⊙ M ⊙ w2` (`[n×H]`) and
+    /// `∂x = G · W1ᵀ`.
+    fn backward_emb<T: WithDType>(&self, w1: &[T], rest: &[T], g: &[T], mask: &[u8]) -> Vec<T> {
+        let (q, e, h) = (self.q, self.e, self.h);
+        let zero = T::from_f64(0.0);
+        let mut demb = vec![zero; self.b * q * e];
+        demb.par_chunks_mut(q * e).enumerate().for_each(|(b, d)| {
+            let w1 = &w1[b * e * h..(b + 1) * e * h];
+            let w2 = &rest[b * (2 * h + 1) + h..b * (2 * h + 1) + 2 * h];
+            d.par_chunks_mut(CHUNK * e).enumerate().for_each_init(
+                || vec![zero; CHUNK * h],
+                |gm, (c, d)| {
+                    let q0 = c * CHUNK;
+                    let n = d.len() / e;
+                    let m = &mask[(b * q + q0) * h..(b * q + q0 + n) * h];
+                    for ((row, mr), &gv) in gm.chunks_exact_mut(h).zip(m.chunks_exact(h)).zip(&g[b * q + q0..]) {
+                        for ((o, &mv), &w) in row.iter_mut().zip(mr).zip(w2) {
+                            *o = if mv != 0 { gv * w } else { zero };
+                        }
+                    }
+                    // ∂x [n×e] = G [n×h] · W1ᵀ [h×e]; W1ᵀ is w1 read column-major.
+                    // SAFETY: gm holds n×h, w1 e×h and d n×e values, row-major.
+                    unsafe {
+                        gemm_strided(
+                            n,
+                            e,
+                            h,
+                            d.as_mut_ptr(),
+                            e as isize,
+                            gm.as_ptr(),
+                            h as isize,
+                            1,
+                            w1.as_ptr(),
+                            1,
+                            h as isize,
+                            false,
+                            T::from_f64(1.0),
+                        )
+                    };
+                },
+            );
+        });
+        demb
+    }
 }
 
 impl CustomOp3 for GeneratedMlpOp {
@@ -376,19 +419,43 @@ impl CustomOp3 for GeneratedMlpOp {
                 })
             })
         }
+        fn run_emb<T: WithDType>(
+            op: &GeneratedMlpOp,
+            w1: &Tensor,
+            rest: &Tensor,
+            grad: &Tensor,
+            mask: &[u8],
+        ) -> CResult<Vec<T>> {
+            with_slice::<T, _>(w1, "fused op backward", |w1| {
+                with_slice::<T, _>(rest, "fused op backward", |rest| {
+                    with_slice::<T, _>(grad, "fused op backward", |g| Ok(op.backward_emb(w1, rest, g, mask)))
+                })
+            })
+        }
         let dev = w1.device();
-        let (dw1, drest) = match w1.dtype() {
+        let want_demb = emb.track_op();
+        let (dw1, drest, demb) = match w1.dtype() {
             candle_core::DType::F32 => {
                 let (a, b) = run::<f32>(self, w1, rest, emb, grad, mask)?;
-                (Tensor::from_vec(a, w1.shape(), dev)?, Tensor::from_vec(b, rest.shape(), dev)?)
+                let d = if want_demb { Some(run_emb::<f32>(self, w1, rest, grad, mask)?) } else { None };
+                (
+                    Tensor::from_vec(a, w1.shape(), dev)?,
+                    Tensor::from_vec(b, rest.shape(), dev)?,
+                    d.map(|d| Tensor::from_vec(d, emb.shape(), dev)).transpose()?,
+                )
             }
             candle_core::DType::F64 => {
                 let (a, b) = run::<f64>(self, w1, rest, emb, grad, mask)?;
-                (Tensor::from_vec(a, w1.shape(), dev)?, Tensor::from_vec(b, rest.shape(), dev)?)
+                let d = if want_demb { Some(run_emb::<f64>(self, w1, rest, grad, mask)?) } else { None };
+                (
+                    Tensor::from_vec(a, w1.shape(), dev)?,
+                    Tensor::from_vec(b, rest.shape(), dev)?,
+                    d.map(|d| Tensor::from_vec(d, emb.shape(), dev)).transpose()?,
+                )
             }
             d => candle_core::bail!("fused generated MLP: f32 or f64 only, got {d:?}"),
         };
-        Ok((Some(dw1), Some(drest), None))
+        Ok((Some(dw1), Some(drest), demb))
     }
 }
 
@@ -430,11 +497,19 @@ struct LinearOp {
 
 /// A raw pointer that may cross threads: every task writes a disjoint set of columns.
 #[derive(Clone, Copy)]
-struct SendPtr<T>(*mut T);
+pub(crate) struct SendPtr<T>(pub(crate) *mut T);
 // SAFETY: used only to write disjoint elements from rayon tasks (see `LinearOp::forward`).
 unsafe impl<T> Send for SendPtr<T> {}
 // SAFETY: as above.
 unsafe impl<T> Sync for SendPtr<T> {}
+
+impl<T> SendPtr<T> {
+    /// The pointer; a method, so that a closure calling it captures the whole `SendPtr`
+    /// (which is `Sync`) rather than its raw field.
+    pub(crate) fn ptr(&self) -> *mut T {
+        self.0
+    }
+}
 
 impl LinearOp {
     fn forward<T: WithDType>(&self, x: &[T], w: &[T], bias: &[T]) -> Vec<T> {

@@ -16,6 +16,7 @@ use crate::config::Kernels;
 
 pub mod bn;
 pub mod conv;
+pub mod dense;
 pub mod maxpool;
 pub mod mlp;
 pub mod profile;

@@ -190,6 +190,10 @@ pub struct Args {
     /// Print only the final summary.
     #[arg(long, short)]
     pub quiet: bool,
+    /// Time the parts of every training iteration and write them to each run folder's
+    /// profile.jsonl (one line per region, as `hyperpose train --profile` prints).
+    #[arg(long)]
+    pub profile: bool,
 }
 
 /// Everything a run depends on, after defaults and --smoke are applied.
@@ -207,6 +211,7 @@ struct Protocol {
     /// Budget checks (and checkpoints) per run.
     chunks: u64,
     smoke: bool,
+    profile: bool,
     train_per_shape: usize,
     test_per_shape: usize,
     train_seed: u64,
@@ -290,6 +295,7 @@ fn protocol(args: &Args) -> Result<Protocol> {
         // Each chunk ends with a checkpoint (~135 MB for ResNet-18 and Adam): few in a smoke run.
         chunks: if args.smoke { 2 } else { 10 },
         smoke: args.smoke,
+        profile: args.profile,
         train_per_shape: train_n,
         test_per_shape: test_n,
         train_seed: args.train_seed,
@@ -525,6 +531,8 @@ fn run_one(
         cfg.model.embedding
     ));
     super::train::record_invocation(&dir)?;
+    hyperpose_model::ops::profile::enable(p.profile);
+    let _ = hyperpose_model::ops::profile::take();
     let summary = train_within(
         cfg.clone(),
         &dir,
@@ -534,6 +542,12 @@ fn run_one(
         &TrainOptions { progress: !quiet, ..TrainOptions::default() },
     )
     .with_context(|| format!("training {}", dir.display()))?;
+    if p.profile {
+        hyperpose_model::ops::profile::enable(false);
+        let text: String =
+            super::train::profile_lines(summary.steps, summary.seconds).iter().map(|l| format!("{l}\n")).collect();
+        super::eval::write_atomic(&dir.join("profile.jsonl"), text.as_bytes())?;
+    }
     if summary.stopped_at_budget {
         say(format!(
             "[{label}] the budget ran out after {} of {} planned iterations (slower than the probe)",
@@ -994,6 +1008,7 @@ mod tests {
             out: PathBuf::from("runs/q"),
             force: false,
             smoke: false,
+            profile: false,
             quiet: true,
         }
     }

@@ -68,6 +68,29 @@ pub struct Args {
     /// Replace a run that --out already holds (its config, metrics and checkpoint are deleted).
     #[arg(long, conflicts_with = "resume")]
     pub force: bool,
+    /// Time the parts of every iteration (data wait, queries, forward, backward, gradient
+    /// norm, Adam, checkpoints, and the fused ops inside them) and print one JSON line per
+    /// region at the end: `{"region", "seconds", "calls", "seconds_per_step", "share"}`.
+    #[arg(long)]
+    pub profile: bool,
+}
+
+/// The recorded [`profile`](hyperpose_model::ops::profile) regions of `steps` iterations
+/// that took `seconds`, largest first, as JSON objects (and clears them).
+pub fn profile_lines(steps: u64, seconds: f64) -> Vec<serde_json::Value> {
+    let n = steps.max(1) as f64;
+    hyperpose_model::ops::profile::take()
+        .into_iter()
+        .map(|e| {
+            serde_json::json!({
+                "region": e.name,
+                "seconds": e.seconds,
+                "calls": e.calls,
+                "seconds_per_step": e.seconds / n,
+                "share": e.seconds / seconds.max(1e-12),
+            })
+        })
+        .collect()
 }
 
 /// SIGINT and SIGTERM ask training to stop after the current iteration (with a checkpoint);
@@ -141,6 +164,7 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
 pub fn run(args: Args) -> anyhow::Result<()> {
     hyperpose_model::alloc::tune_allocator();
     let opts = TrainOptions { progress: !args.quiet, stop_after: None };
+    hyperpose_model::ops::profile::enable(args.profile);
     let (summary, dir) = if let Some(dir) = &args.resume {
         if args.config.is_some() || args.data.is_some() {
             bail!("--resume uses the run's saved configuration; drop --config/--data");
@@ -192,6 +216,11 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         record_invocation(out)?;
         (trainer.run(out, &opts)?, out)
     };
+    if args.profile {
+        for line in profile_lines(summary.losses.len() as u64, summary.seconds) {
+            eprintln!("{line}");
+        }
+    }
     if summary.interrupted {
         let sig = stop_request().load(Ordering::SeqCst) as i32;
         eprintln!(
