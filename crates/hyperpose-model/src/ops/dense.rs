@@ -26,7 +26,7 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Result as CResult, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use super::conv::{cpu_slice, with_slice};
+use super::conv::with_slice;
 use super::mlp::{gemm_strided, SendPtr};
 use super::profile;
 
@@ -196,6 +196,12 @@ impl DenseOp {
     }
 }
 
+impl super::Forward3 for DenseOp {
+    fn forward3<T: WithDType>(&self, a: &[T], b: &[T], c: &[T]) -> Vec<T> {
+        self.forward(a, b, c)
+    }
+}
+
 impl CustomOp3 for DenseOp {
     fn name(&self) -> &'static str {
         "fused-dense"
@@ -211,21 +217,8 @@ impl CustomOp3 for DenseOp {
         l3: &Layout,
     ) -> CResult<(CpuStorage, Shape)> {
         let _g = profile::scope("dense.fwd");
-        let shape = Shape::from((self.b, self.q, self.o));
-        let out = match s1 {
-            CpuStorage::F32(_) => CpuStorage::F32(self.forward::<f32>(
-                cpu_slice(s1, l1, self.name())?,
-                cpu_slice(s2, l2, self.name())?,
-                cpu_slice(s3, l3, self.name())?,
-            )),
-            CpuStorage::F64(_) => CpuStorage::F64(self.forward::<f64>(
-                cpu_slice(s1, l1, self.name())?,
-                cpu_slice(s2, l2, self.name())?,
-                cpu_slice(s3, l3, self.name())?,
-            )),
-            _ => candle_core::bail!("fused dense: f32 or f64 only"),
-        };
-        Ok((out, shape))
+        let out = super::cpu_fwd3(self, "fused dense", [(s1, l1), (s2, l2), (s3, l3)])?;
+        Ok((out, Shape::from((self.b, self.q, self.o))))
     }
 
     fn bwd(

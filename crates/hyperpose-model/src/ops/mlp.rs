@@ -26,7 +26,7 @@ use std::sync::Mutex;
 use candle_core::{CpuStorage, CustomOp3, Layout, Result as CResult, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use super::conv::{cpu_slice, with_slice};
+use super::conv::with_slice;
 use super::profile;
 
 /// Queries per chunk: the `[C×H]` hidden buffer (256 × 256 floats, 256 KB) stays in L2.
@@ -358,6 +358,12 @@ impl GeneratedMlpOp {
     }
 }
 
+impl super::Forward3 for GeneratedMlpOp {
+    fn forward3<T: WithDType>(&self, a: &[T], b: &[T], c: &[T]) -> Vec<T> {
+        self.forward(a, b, c)
+    }
+}
+
 impl CustomOp3 for GeneratedMlpOp {
     fn name(&self) -> &'static str {
         "fused-generated-mlp"
@@ -373,21 +379,8 @@ impl CustomOp3 for GeneratedMlpOp {
         l3: &Layout,
     ) -> CResult<(CpuStorage, Shape)> {
         let _g = profile::scope("head.fwd");
-        let shape = Shape::from((self.b, self.q));
-        let out = match s1 {
-            CpuStorage::F32(_) => CpuStorage::F32(self.forward::<f32>(
-                cpu_slice(s1, l1, self.name())?,
-                cpu_slice(s2, l2, self.name())?,
-                cpu_slice(s3, l3, self.name())?,
-            )),
-            CpuStorage::F64(_) => CpuStorage::F64(self.forward::<f64>(
-                cpu_slice(s1, l1, self.name())?,
-                cpu_slice(s2, l2, self.name())?,
-                cpu_slice(s3, l3, self.name())?,
-            )),
-            _ => candle_core::bail!("fused generated MLP: f32 or f64 only"),
-        };
-        Ok((out, shape))
+        let out = super::cpu_fwd3(self, "fused generated MLP", [(s1, l1), (s2, l2), (s3, l3)])?;
+        Ok((out, Shape::from((self.b, self.q))))
     }
 
     fn bwd(
@@ -626,6 +619,12 @@ impl LinearOp {
     }
 }
 
+impl super::Forward3 for LinearOp {
+    fn forward3<T: WithDType>(&self, a: &[T], b: &[T], c: &[T]) -> Vec<T> {
+        self.forward(a, b, c)
+    }
+}
+
 impl CustomOp3 for LinearOp {
     fn name(&self) -> &'static str {
         "fused-linear"
@@ -641,21 +640,8 @@ impl CustomOp3 for LinearOp {
         l3: &Layout,
     ) -> CResult<(CpuStorage, Shape)> {
         let _g = profile::scope("head.linear.fwd");
-        let shape = Shape::from((self.b, self.n));
-        let out = match s1 {
-            CpuStorage::F32(_) => CpuStorage::F32(self.forward::<f32>(
-                cpu_slice(s1, l1, self.name())?,
-                cpu_slice(s2, l2, self.name())?,
-                cpu_slice(s3, l3, self.name())?,
-            )),
-            CpuStorage::F64(_) => CpuStorage::F64(self.forward::<f64>(
-                cpu_slice(s1, l1, self.name())?,
-                cpu_slice(s2, l2, self.name())?,
-                cpu_slice(s3, l3, self.name())?,
-            )),
-            _ => candle_core::bail!("fused linear: f32 or f64 only"),
-        };
-        Ok((out, shape))
+        let out = super::cpu_fwd3(self, "fused linear", [(s1, l1), (s2, l2), (s3, l3)])?;
+        Ok((out, Shape::from((self.b, self.n))))
     }
 
     fn bwd(

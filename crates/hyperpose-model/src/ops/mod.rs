@@ -10,7 +10,7 @@
 //! They apply to f32 tensors on the CPU when the model's [`Kernels`] is `Fused`; everywhere
 //! else (CUDA, [`Kernels::Candle`]) the layers use candle's own ops.
 
-use candle_core::{DType, Device, Tensor};
+use candle_core::{CpuStorage, DType, Device, Layout, Tensor, WithDType};
 
 use crate::config::Kernels;
 
@@ -24,4 +24,34 @@ pub mod profile;
 /// Whether the fused CPU kernels apply to `t` under `kernels`.
 pub fn fused(kernels: Kernels, t: &Tensor) -> bool {
     kernels == Kernels::Fused && matches!(t.device(), Device::Cpu) && t.dtype() == DType::F32
+}
+
+/// The forward pass of a three-input fused op, generic over the float type, so that
+/// [`cpu_fwd3`] can do the f32/f64 dispatch once for every such op.
+pub(crate) trait Forward3 {
+    /// The output values from the three inputs' contiguous values.
+    fn forward3<T: WithDType>(&self, a: &[T], b: &[T], c: &[T]) -> Vec<T>;
+}
+
+/// `op`'s forward on three CPU storages of one float type (f32 or f64); `name` is the op's,
+/// for errors.
+pub(crate) fn cpu_fwd3<O: Forward3>(
+    op: &O,
+    name: &str,
+    [(s1, l1), (s2, l2), (s3, l3)]: [(&CpuStorage, &Layout); 3],
+) -> candle_core::Result<CpuStorage> {
+    use conv::cpu_slice;
+    Ok(match s1 {
+        CpuStorage::F32(_) => CpuStorage::F32(op.forward3::<f32>(
+            cpu_slice(s1, l1, name)?,
+            cpu_slice(s2, l2, name)?,
+            cpu_slice(s3, l3, name)?,
+        )),
+        CpuStorage::F64(_) => CpuStorage::F64(op.forward3::<f64>(
+            cpu_slice(s1, l1, name)?,
+            cpu_slice(s2, l2, name)?,
+            cpu_slice(s3, l3, name)?,
+        )),
+        _ => candle_core::bail!("{name}: f32 or f64 only"),
+    })
 }
