@@ -5,7 +5,9 @@
 //! one thread and gradients are computed for constants. The ops here keep candle's autograd
 //! (each is a `CustomOp` whose `bwd` returns the exact gradient) but do the arithmetic with
 //! im2col + `gemm` and multi-threaded fused loops. Each is checked against the candle op it
-//! replaces, in value and in gradient (finite differences in f64), in `tests/ops.rs`.
+//! replaces, in value and in gradient (finite differences in f64), in `tests/ops_trunk.rs`
+//! (convolution, batch norm, max pool) and `tests/ops_head.rs` (generated MLP, hyper-layer
+//! linear, IPDF dense layers).
 //!
 //! They apply to f32 tensors on the CPU when the model's [`Kernels`] is `Fused`; everywhere
 //! else (CUDA, [`Kernels::Candle`]) the layers use candle's own ops.
