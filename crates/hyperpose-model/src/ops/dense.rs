@@ -183,12 +183,16 @@ impl DenseOp {
                 },
             )
             .collect();
+        // One parallel pass over blocks of ∂w, each adding the tasks' partials in task order.
+        const BLOCK: usize = 4096;
         let mut dw = vec![zero; no * ni];
+        dw.par_chunks_mut(BLOCK).enumerate().for_each(|(k, a)| {
+            for (pw, _) in &partial {
+                a.iter_mut().zip(&pw[k * BLOCK..]).for_each(|(a, &v)| *a += v);
+            }
+        });
         let mut db = vec![zero; nb * no];
-        for (t, (pw, pb)) in partial.iter().enumerate() {
-            dw.par_chunks_mut(4096)
-                .zip(pw.par_chunks(4096))
-                .for_each(|(a, p)| a.iter_mut().zip(p).for_each(|(a, &v)| *a += v));
+        for (t, (_, pb)) in partial.iter().enumerate() {
             let b = t / groups;
             db[b * no..(b + 1) * no].iter_mut().zip(pb).for_each(|(a, &v)| *a += v);
         }

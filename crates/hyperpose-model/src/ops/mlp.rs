@@ -396,56 +396,40 @@ impl CustomOp3 for GeneratedMlpOp {
         let mask = guard
             .as_deref()
             .ok_or_else(|| candle_core::Error::Msg("fused generated MLP: backward before forward".into()))?;
+        let want_demb = emb.track_op();
+        // Every gradient from one borrow of the inputs; the embedding's only when it is tracked.
+        type Grads<T> = (Vec<T>, Vec<T>, Option<Vec<T>>);
         fn run<T: WithDType>(
             op: &GeneratedMlpOp,
-            w1: &Tensor,
-            rest: &Tensor,
-            emb: &Tensor,
-            grad: &Tensor,
+            [w1, rest, emb, grad]: [&Tensor; 4],
             mask: &[u8],
-        ) -> CResult<(Vec<T>, Vec<T>)> {
+            want_demb: bool,
+        ) -> CResult<Grads<T>> {
             with_slice::<T, _>(w1, "fused op backward", |w1| {
                 with_slice::<T, _>(rest, "fused op backward", |rest| {
                     with_slice::<T, _>(emb, "fused op backward", |emb| {
-                        with_slice::<T, _>(grad, "fused op backward", |g| Ok(op.backward(w1, rest, emb, g, mask)))
+                        with_slice::<T, _>(grad, "fused op backward", |g| {
+                            let (dw1, drest) = op.backward(w1, rest, emb, g, mask);
+                            Ok((dw1, drest, want_demb.then(|| op.backward_emb(w1, rest, g, mask))))
+                        })
                     })
                 })
             })
         }
-        fn run_emb<T: WithDType>(
-            op: &GeneratedMlpOp,
-            w1: &Tensor,
-            rest: &Tensor,
-            grad: &Tensor,
-            mask: &[u8],
-        ) -> CResult<Vec<T>> {
-            with_slice::<T, _>(w1, "fused op backward", |w1| {
-                with_slice::<T, _>(rest, "fused op backward", |rest| {
-                    with_slice::<T, _>(grad, "fused op backward", |g| Ok(op.backward_emb(w1, rest, g, mask)))
-                })
-            })
-        }
         let dev = w1.device();
-        let want_demb = emb.track_op();
+        macro_rules! finish {
+            ($t:ty) => {{
+                let (a, b, d) = run::<$t>(self, [w1, rest, emb, grad], mask, want_demb)?;
+                (
+                    Tensor::from_vec(a, w1.shape(), dev)?,
+                    Tensor::from_vec(b, rest.shape(), dev)?,
+                    d.map(|d| Tensor::from_vec(d, emb.shape(), dev)).transpose()?,
+                )
+            }};
+        }
         let (dw1, drest, demb) = match w1.dtype() {
-            candle_core::DType::F32 => {
-                let (a, b) = run::<f32>(self, w1, rest, emb, grad, mask)?;
-                let d = if want_demb { Some(run_emb::<f32>(self, w1, rest, grad, mask)?) } else { None };
-                (
-                    Tensor::from_vec(a, w1.shape(), dev)?,
-                    Tensor::from_vec(b, rest.shape(), dev)?,
-                    d.map(|d| Tensor::from_vec(d, emb.shape(), dev)).transpose()?,
-                )
-            }
-            candle_core::DType::F64 => {
-                let (a, b) = run::<f64>(self, w1, rest, emb, grad, mask)?;
-                let d = if want_demb { Some(run_emb::<f64>(self, w1, rest, grad, mask)?) } else { None };
-                (
-                    Tensor::from_vec(a, w1.shape(), dev)?,
-                    Tensor::from_vec(b, rest.shape(), dev)?,
-                    d.map(|d| Tensor::from_vec(d, emb.shape(), dev)).transpose()?,
-                )
-            }
+            candle_core::DType::F32 => finish!(f32),
+            candle_core::DType::F64 => finish!(f64),
             d => candle_core::bail!("fused generated MLP: f32 or f64 only, got {d:?}"),
         };
         Ok((Some(dw1), Some(drest), demb))
