@@ -21,7 +21,7 @@ use std::cell::RefCell;
 use std::collections::HashMap;
 
 use candle_core::backprop::GradStore;
-use candle_core::{CpuStorage, Device, InplaceOp1, Layout, Result as CResult, Tensor, Var};
+use candle_core::{CpuStorage, DType, Device, InplaceOp1, Layout, Result as CResult, Tensor, Var};
 use rayon::prelude::*;
 
 use crate::error::{ModelError, Result};
@@ -124,8 +124,12 @@ impl Adam {
         let moments = params
             .iter()
             .map(|(_, v)| -> Result<Moments> {
+                // The fused update is written for f32; other types (f64 reference runs) take the
+                // generic tensor path, which does the same arithmetic.
                 Ok(match v.device() {
-                    Device::Cpu => Moments::Cpu(vec![0.0; v.elem_count()], vec![0.0; v.elem_count()]),
+                    Device::Cpu if v.dtype() == DType::F32 => {
+                        Moments::Cpu(vec![0.0; v.elem_count()], vec![0.0; v.elem_count()])
+                    }
                     _ => Moments::Device(v.zeros_like()?, v.zeros_like()?),
                 })
             })
@@ -152,7 +156,7 @@ impl Adam {
         for (_, var) in &self.params {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
             total += match var.device() {
-                Device::Cpu => crate::ops::conv::with_slice::<f32, _>(g, "adam", |gs| {
+                Device::Cpu if g.dtype() == DType::F32 => crate::ops::conv::with_slice::<f32, _>(g, "adam", |gs| {
                     let partial = |c: &[f32]| c.iter().map(|&x| f64::from(x) * f64::from(x)).sum::<f64>();
                     Ok(if gs.len() >= 2 * CHUNK {
                         let parts: Vec<f64> = gs.par_chunks(CHUNK).map(partial).collect();
@@ -161,7 +165,7 @@ impl Adam {
                         partial(gs)
                     })
                 })?,
-                _ => g.to_dtype(candle_core::DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?,
+                _ => g.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?,
             };
         }
         Ok(total.sqrt())
@@ -207,8 +211,10 @@ impl Adam {
                     let denom = ((nv.sqrt()? / bc2.sqrt())? + self.cfg.eps)?;
                     let upd = ((&nm / &denom)? * (lr / bc1))?;
                     var.set(&(var.as_tensor() - upd)?)?;
-                    *m = nm;
-                    *v = nv;
+                    // Detached: the gradient carries the step's graph, and moments built from
+                    // it would keep every step's activations alive.
+                    *m = nm.detach();
+                    *v = nv.detach();
                 }
             }
         }
@@ -252,7 +258,7 @@ impl Adam {
                         found: t.dims().to_vec(),
                     });
                 }
-                pair.push(t.to_dtype(candle_core::DType::F32)?);
+                pair.push(t.to_dtype(var.dtype())?);
             }
             let (v, m) = (pair.pop().expect("two"), pair.pop().expect("two"));
             new.push(match mom {
@@ -298,6 +304,43 @@ mod tests {
         let worst = got.iter().zip(&p).map(|(a, b)| (*a as f64 - b).abs()).fold(0.0, f64::max);
         assert!(worst < 1e-5, "max deviation {worst}");
         assert_eq!(adam.step_count(), 3);
+    }
+
+    /// The generic path (here an f64 parameter on the CPU; on CUDA every parameter) does the
+    /// same update, and its moments keep nothing of the step's graph: candle's gradients are
+    /// tracked tensors, and moments built from them held every step's activations alive.
+    #[test]
+    fn generic_step_matches_reference_formula_and_drops_the_graph() {
+        let n = 1000;
+        let p0: Vec<f64> = (0..n).map(|i| ((i as f64) * 0.37).sin()).collect();
+        let var = Var::from_slice(&p0, n, &Device::Cpu).unwrap();
+        let mut adam = Adam::new(vec![("p".into(), var.clone())], AdamConfig::default()).unwrap();
+        assert!(matches!(adam.moments[0], Moments::Device(..)), "f64 takes the generic path");
+        let target =
+            Tensor::from_vec((0..n).map(|i| ((i as f64) * 0.11).cos()).collect::<Vec<f64>>(), n, &Device::Cpu).unwrap();
+        let (mut m, mut v, mut p) = (vec![0f64; n], vec![0f64; n], p0.clone());
+        for t in 1..=3 {
+            // A loss through an op whose derivative reads the variable (as a layer's weight
+            // gradient reads the activations), so that the gradient is tracked.
+            let loss = (var.as_tensor().sqr().unwrap() - &target).unwrap().sqr().unwrap().sum_all().unwrap();
+            let grads = loss.backward().unwrap();
+            let gt = grads.get(var.as_tensor()).unwrap();
+            assert!(gt.track_op(), "the gradient is part of the graph (else this test shows nothing)");
+            let g: Vec<f64> = gt.to_vec1().unwrap();
+            let lr = 1e-2 * t as f64;
+            adam.step(&grads, lr).unwrap();
+            let (bc1, bc2) = (1.0 - 0.9f64.powi(t), 1.0 - 0.999f64.powi(t));
+            for i in 0..n {
+                m[i] = 0.9 * m[i] + 0.1 * g[i];
+                v[i] = 0.999 * v[i] + 0.001 * g[i] * g[i];
+                p[i] -= lr * (m[i] / bc1) / ((v[i] / bc2).sqrt() + 1e-8);
+            }
+        }
+        let got: Vec<f64> = var.as_tensor().to_vec1().unwrap();
+        let worst = got.iter().zip(&p).map(|(a, b)| (a - b).abs()).fold(0.0, f64::max);
+        assert!(worst < 1e-12, "max deviation {worst}");
+        let state = adam.state_tensors().unwrap();
+        assert!(!state["m.p"].track_op() && !state["v.p"].track_op(), "the moments hold the step's graph");
     }
 
     /// The gradient norm equals the f64 norm of the gradient, and is the same whatever the

@@ -18,6 +18,11 @@ use crate::resnet::BackboneKind;
 pub struct ModelConfig {
     /// The ResNet trunk.
     pub backbone: BackboneKind,
+    /// Channels of the trunk's stem and first stage (torchvision's 64); the later stages have
+    /// 2×, 4× and 8× as many, so the features are `8 · width` long (`32 · width` for the
+    /// bottleneck ResNets). Pretrained torchvision weights need 64; a narrower trunk trains
+    /// faster from scratch (a quarter of the width is about a sixteenth of the arithmetic).
+    pub backbone_width: usize,
     /// Subtract the ImageNet mean and divide by its standard deviation first (what
     /// torchvision's pretrained weights expect).
     pub imagenet_normalize: bool,
@@ -28,6 +33,35 @@ pub struct ModelConfig {
     /// Which implementation runs the layers on the CPU (the results agree to float
     /// tolerance; `candle` is the reference the fused kernels are tested against).
     pub kernels: Kernels,
+    /// The float type of the weights, activations and gradients in training.
+    pub precision: Precision,
+}
+
+/// The float type a model trains in.
+///
+/// f32 is what every published number uses. f64 runs the same code — the fused kernels and
+/// candle's ops alike — in double precision: rounding then stays near 1e-16, so two
+/// implementations of the network can be compared over a whole training run to rounding
+/// level (`tests/equivalence.rs`), which f32 cannot show. It is about twice as slow and twice
+/// the memory. Evaluation on grids (densities, metrics, plots) always runs in f32.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Precision {
+    /// Single precision (the default).
+    #[default]
+    F32,
+    /// Double precision (reference checks).
+    F64,
+}
+
+impl Precision {
+    /// The candle dtype.
+    pub fn dtype(self) -> candle_core::DType {
+        match self {
+            Precision::F32 => candle_core::DType::F32,
+            Precision::F64 => candle_core::DType::F64,
+        }
+    }
 }
 
 /// The implementation of the network's layers.
@@ -35,7 +69,7 @@ pub struct ModelConfig {
 #[serde(rename_all = "lowercase")]
 pub enum Kernels {
     /// HyperPose's fused CPU kernels (candle custom ops with hand-written backward passes)
-    /// where they apply — f32 on the CPU — and candle's ops elsewhere (e.g. CUDA).
+    /// where they apply — f32 or f64 on the CPU — and candle's ops elsewhere (e.g. CUDA).
     #[default]
     Fused,
     /// candle's own ops everywhere (the reference path).
@@ -46,10 +80,12 @@ impl Default for ModelConfig {
     fn default() -> Self {
         ModelConfig {
             backbone: BackboneKind::Resnet18,
+            backbone_width: crate::resnet::TORCHVISION_WIDTH,
             imagenet_normalize: true,
             head: HeadConfig::default(),
             embedding: EmbeddingConfig::default(),
             kernels: Kernels::default(),
+            precision: Precision::default(),
         }
     }
 }
@@ -237,6 +273,9 @@ impl TrainConfig {
         if self.device != "cpu" && self.device != "cuda" {
             return bad(format!("device must be `cpu` or `cuda`, got `{}`", self.device));
         }
+        if self.model.backbone_width == 0 {
+            return bad("backbone_width must be at least 1".into());
+        }
         if let HeadConfig::Hyper { hidden: 0 } | HeadConfig::Ipdf { width: 0, .. } = self.model.head {
             return bad("head width must be at least 1".into());
         }
@@ -289,6 +328,12 @@ mod tests {
         assert!(e.contains("bad.toml") && e.contains("iterashuns"), "{e}");
         let e = TrainConfig::from_toml("batch_size = 0\n", p).unwrap_err().to_string();
         assert!(e.contains("bad.toml") && e.contains("batch_size"), "{e}");
+        let e = TrainConfig::from_toml("[model]\nbackbone_width = 0\n", p).unwrap_err().to_string();
+        assert!(e.contains("bad.toml") && e.contains("backbone_width"), "{e}");
+        let e = TrainConfig::from_toml("[model]\nprecision = \"f16\"\n", p).unwrap_err().to_string();
+        assert!(e.contains("bad.toml") && e.contains("f16"), "{e}");
+        let ok = TrainConfig::from_toml("[model]\nprecision = \"f64\"\nbackbone_width = 16\n", p).unwrap();
+        assert_eq!((ok.model.precision, ok.model.backbone_width), (Precision::F64, 16));
         let e = TrainConfig::from_toml("[model]\nbackbone = \"resnet7\"\n", p).unwrap_err().to_string();
         assert!(e.contains("resnet7"), "{e}");
         let e = TrainConfig::from_toml("grad_clip = -1.0\n", p).unwrap_err().to_string();

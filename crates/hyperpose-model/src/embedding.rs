@@ -156,7 +156,7 @@ impl Embedding {
                 let weight = ps.create("embedding.siren.weight", &[features, 9], Init::Const(0.0), true)?;
                 let b = ps.create("embedding.siren.bias", &[features], Init::Const(bias), true)?;
                 if let Some(p) = ps.get("embedding.siren.weight") {
-                    p.var.set(&Tensor::from_vec(w, (features, 9), ps.device())?)?;
+                    p.var.set(&Tensor::from_vec(w, (features, 9), ps.device())?.to_dtype(ps.dtype())?)?;
                 }
                 Embedding::Siren { weight, bias: b, omega_0 }
             }
@@ -201,7 +201,7 @@ impl Embedding {
             Embedding::Siren { weight, bias, omega_0 } => {
                 dims.push(9);
                 let flat: Vec<f32> = rotations.iter().flatten().copied().collect();
-                let r = Tensor::from_vec(flat, dims, device)?;
+                let r = Tensor::from_vec(flat, dims, device)?.to_dtype(weight.dtype())?;
                 let pre = r.broadcast_matmul(&weight.t()?)?.broadcast_add(bias)?;
                 (pre * *omega_0 as f64)?.sin()
             }
@@ -221,8 +221,8 @@ impl Embedding {
                 }
             }
             Embedding::Siren { weight, bias, omega_0 } => CpuEmbedding::Siren {
-                weight: weight.flatten_all()?.to_vec1()?,
-                bias: bias.to_vec1()?,
+                weight: weight.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1()?,
+                bias: bias.to_dtype(candle_core::DType::F32)?.to_vec1()?,
                 omega_0: *omega_0,
             },
         })

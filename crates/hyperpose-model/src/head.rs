@@ -209,13 +209,14 @@ impl Head {
         let HeadInner::Ipdf { feat, rot, layers, out } = &self.inner else { return Ok(None) };
         let cpu = candle_core::Device::Cpu;
         // Weights are stored [out, in]; the kernel wants [in, out].
-        let io = |t: &Tensor| -> CResult<Vec<f32>> { t.t()?.contiguous()?.to_device(&cpu)?.flatten_all()?.to_vec1() };
-        let first: Vec<Vec<f32>> = feat.forward(features)?.broadcast_add(&rot.bias)?.to_device(&cpu)?.to_vec2()?;
+        let f32s = |t: &Tensor| t.to_device(&cpu)?.to_dtype(candle_core::DType::F32);
+        let io = |t: &Tensor| -> CResult<Vec<f32>> { f32s(&t.t()?.contiguous()?)?.flatten_all()?.to_vec1() };
+        let first: Vec<Vec<f32>> = f32s(&feat.forward(features)?.broadcast_add(&rot.bias)?)?.to_vec2()?;
         let w_rot = io(&rot.weight)?;
         let hidden: Vec<(Vec<f32>, Vec<f32>)> =
-            layers.iter().map(|l| Ok((io(&l.weight)?, l.bias.to_device(&cpu)?.to_vec1()?))).collect::<CResult<_>>()?;
-        let w_out = out.weight.to_device(&cpu)?.flatten_all()?.to_vec1()?;
-        let b_out = out.bias.to_device(&cpu)?.to_vec1::<f32>()?[0];
+            layers.iter().map(|l| Ok((io(&l.weight)?, f32s(&l.bias)?.to_vec1()?))).collect::<CResult<_>>()?;
+        let w_out = f32s(&out.weight)?.flatten_all()?.to_vec1()?;
+        let b_out = f32s(&out.bias)?.to_vec1::<f32>()?[0];
         Ok(Some(
             first
                 .into_iter()

@@ -52,7 +52,7 @@ pub mod resnet;
 pub mod train;
 
 pub use adam::{Adam, AdamConfig};
-pub use config::{DataFormat, Kernels, ModelConfig, QueryMode, TrainConfig};
+pub use config::{DataFormat, Kernels, ModelConfig, Precision, QueryMode, TrainConfig};
 pub use embedding::{EmbeddingConfig, PositionalFormConfig};
 pub use error::{ModelError, Result};
 pub use head::HeadConfig;

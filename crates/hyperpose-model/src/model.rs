@@ -40,10 +40,23 @@ impl Model {
     /// A freshly initialised model (seeded: the same seed gives the same weights).
     pub fn new(cfg: &ModelConfig, device: &Device, seed: u64) -> Result<Self> {
         cfg.embedding.validate().map_err(|m| ModelError::Invalid(format!("embedding: {m}")))?;
-        let mut params = ParamStore::new(device, seed);
-        let backbone = ResNet::new(&mut params, BACKBONE_PREFIX, cfg.backbone, cfg.imagenet_normalize, cfg.kernels)?;
+        let mut params = ParamStore::with_dtype(device, seed, cfg.precision.dtype());
+        let backbone = ResNet::new(
+            &mut params,
+            BACKBONE_PREFIX,
+            cfg.backbone,
+            cfg.backbone_width,
+            cfg.imagenet_normalize,
+            cfg.kernels,
+        )?;
         let embedding = Embedding::new(&mut params, &cfg.embedding)?;
-        let head = Head::new(&mut params, &cfg.head, cfg.backbone.feature_dim(), embedding.dim(), cfg.kernels)?;
+        let head = Head::new(
+            &mut params,
+            &cfg.head,
+            cfg.backbone.feature_dim_at(cfg.backbone_width),
+            embedding.dim(),
+            cfg.kernels,
+        )?;
         Ok(Model { cfg: cfg.clone(), params, backbone, head, embedding })
     }
 
@@ -100,7 +113,7 @@ impl Model {
                 images.len()
             )));
         }
-        Ok(Tensor::from_slice(images, (batch, 3, height, width), self.device())?)
+        Ok(Tensor::from_slice(images, (batch, 3, height, width), self.device())?.to_dtype(self.params.dtype())?)
     }
 
     /// Feature vectors `[B, F]` in evaluation mode (batch norm with running statistics).
@@ -114,7 +127,7 @@ impl Model {
         if dims.len() != 4 || dims[1] != 3 || dims[0] == 0 {
             return Err(ModelError::Invalid(format!("images must be [B, 3, H, W], got {dims:?}")));
         }
-        Ok(self.backbone.forward(&images.to_dtype(DType::F32)?, train)?)
+        Ok(self.backbone.forward(&images.to_dtype(self.params.dtype())?, train)?)
     }
 
     /// Logits `[B, Q]` of `B·Q` row-major query rotations (image-major) given features `[B, F]`.
@@ -124,8 +137,9 @@ impl Model {
             return Err(ModelError::Invalid(format!("{} queries for {b} images", queries.len())));
         }
         let q = queries.len() / b;
-        let emb =
-            crate::ops::profile::time("phase.embedding", || self.embedding.embed(queries, &[b, q], self.device()))?;
+        let emb = crate::ops::profile::time("phase.embedding", || {
+            self.embedding.embed(queries, &[b, q], self.device())?.to_dtype(self.params.dtype())
+        })?;
         let _g = crate::ops::profile::scope("phase.head_forward");
         Ok(self.head.logits(features, &emb)?)
     }
@@ -145,10 +159,10 @@ impl Model {
     pub fn generated_mlps(&self, features: &Tensor) -> Result<Option<Vec<CpuMlp>>> {
         let Some(g) = self.head.generate(features)? else { return Ok(None) };
         let b = features.dim(0)?;
-        let w1: Vec<Vec<Vec<f32>>> = g.w1.to_device(&Device::Cpu)?.to_vec3()?;
-        let b1: Vec<Vec<f32>> = g.b1.to_device(&Device::Cpu)?.to_vec2()?;
-        let w2: Vec<Vec<f32>> = g.w2.to_device(&Device::Cpu)?.to_vec2()?;
-        let b2: Vec<Vec<f32>> = g.b2.to_device(&Device::Cpu)?.to_vec2()?;
+        let w1: Vec<Vec<Vec<f32>>> = g.w1.to_device(&Device::Cpu)?.to_dtype(DType::F32)?.to_vec3()?;
+        let b1: Vec<Vec<f32>> = g.b1.to_device(&Device::Cpu)?.to_dtype(DType::F32)?.to_vec2()?;
+        let w2: Vec<Vec<f32>> = g.w2.to_device(&Device::Cpu)?.to_dtype(DType::F32)?.to_vec2()?;
+        let b2: Vec<Vec<f32>> = g.b2.to_device(&Device::Cpu)?.to_dtype(DType::F32)?.to_vec2()?;
         Ok(Some(
             (0..b).map(|i| CpuMlp { w1: w1[i].concat(), b1: b1[i].clone(), w2: w2[i].clone(), b2: b2[i][0] }).collect(),
         ))
@@ -247,11 +261,11 @@ impl Model {
         let b = features.dim(0)?;
         let mut out = vec![Vec::with_capacity(rotations.len()); b];
         for chunk in rotations.chunks(GENERIC_CHUNK) {
-            let emb = self.embedding.embed(chunk, &[1, chunk.len()], self.device())?;
+            let emb = self.embedding.embed(chunk, &[1, chunk.len()], self.device())?.to_dtype(self.params.dtype())?;
             for (i, o) in out.iter_mut().enumerate() {
                 let f = features.narrow(0, i, 1)?;
                 let l = self.head.logits(&f, &emb)?.squeeze(0)?.to_device(&Device::Cpu)?;
-                o.extend(l.to_vec1::<f32>()?);
+                o.extend(l.to_dtype(DType::F32)?.to_vec1::<f32>()?);
             }
         }
         Ok(out)

@@ -37,6 +37,7 @@ pub struct Param {
 #[derive(Debug)]
 pub struct ParamStore {
     device: Device,
+    dtype: DType,
     entries: BTreeMap<String, Param>,
     rng: ChaCha8Rng,
 }
@@ -44,7 +45,19 @@ pub struct ParamStore {
 impl ParamStore {
     /// An empty store whose initialisations draw from a ChaCha8 RNG seeded with `seed`.
     pub fn new(device: &Device, seed: u64) -> Self {
-        ParamStore { device: device.clone(), entries: BTreeMap::new(), rng: ChaCha8Rng::seed_from_u64(seed) }
+        Self::with_dtype(device, seed, DType::F32)
+    }
+
+    /// [`ParamStore::new`] with parameters of type `dtype`. The initial values are drawn in f32
+    /// whatever the type, so an f64 store starts from exactly the weights of an f32 store with
+    /// the same seed.
+    pub fn with_dtype(device: &Device, seed: u64, dtype: DType) -> Self {
+        ParamStore { device: device.clone(), dtype, entries: BTreeMap::new(), rng: ChaCha8Rng::seed_from_u64(seed) }
+    }
+
+    /// The parameters' float type.
+    pub fn dtype(&self) -> DType {
+        self.dtype
     }
 
     /// The device the parameters live on.
@@ -72,7 +85,7 @@ impl ParamStore {
                 }
             }
         };
-        let t = Tensor::from_vec(data, shape, &self.device)?;
+        let t = Tensor::from_vec(data, shape, &self.device)?.to_dtype(self.dtype)?;
         let var = Var::from_tensor(&t)?;
         let out = var.as_tensor().clone();
         self.entries.insert(name.to_string(), Param { var, trainable });
@@ -150,7 +163,7 @@ impl ParamStore {
             plan.push((p, t));
         }
         for (p, t) in plan {
-            let t = t.to_dtype(DType::F32)?.to_device(&self.device)?;
+            let t = t.to_dtype(self.dtype)?.to_device(&self.device)?;
             p.var.set(&t)?;
         }
         Ok(())

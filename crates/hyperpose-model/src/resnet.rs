@@ -48,13 +48,14 @@ impl BackboneKind {
         matches!(self, BackboneKind::Resnet50 | BackboneKind::Resnet101)
     }
 
-    /// Length of the pooled feature vector.
+    /// Length of the pooled feature vector at torchvision's width.
     pub fn feature_dim(self) -> usize {
-        if self.bottleneck() {
-            2048
-        } else {
-            512
-        }
+        self.feature_dim_at(TORCHVISION_WIDTH)
+    }
+
+    /// Length of the pooled feature vector of a trunk whose first stage has `width` channels.
+    pub fn feature_dim_at(self, width: usize) -> usize {
+        width * 8 * if self.bottleneck() { 4 } else { 1 }
     }
 
     /// Parses `resnet18`, `resnet34`, `resnet50` or `resnet101`.
@@ -224,6 +225,9 @@ impl Block {
     }
 }
 
+/// The stem's and first stage's channels in torchvision's ResNets.
+pub const TORCHVISION_WIDTH: usize = 64;
+
 /// ImageNet channel means and standard deviations (torchvision's).
 pub const IMAGENET_MEAN: [f32; 3] = [0.485, 0.456, 0.406];
 /// See [`IMAGENET_MEAN`].
@@ -241,21 +245,26 @@ pub struct ResNet {
 }
 
 impl ResNet {
-    /// Creates the parameters under `prefix` (e.g. `backbone.`) in `ps`.
+    /// Creates the parameters under `prefix` (e.g. `backbone.`) in `ps`, with `width`
+    /// channels in the stem and first stage ([`TORCHVISION_WIDTH`] for torchvision's layout).
     pub fn new(
         ps: &mut ParamStore,
         prefix: &str,
         kind: BackboneKind,
+        width: usize,
         imagenet_normalize: bool,
         kernels: Kernels,
     ) -> Result<Self> {
-        let conv1 = Conv::new(ps, &format!("{prefix}conv1"), 3, 64, 7, 2, 3)?;
-        let bn1 = BatchNorm2d::new(ps, &format!("{prefix}bn1"), 64)?;
+        if width == 0 {
+            return Err(ModelError::Invalid("backbone width must be at least 1".into()));
+        }
+        let conv1 = Conv::new(ps, &format!("{prefix}conv1"), 3, width, 7, 2, 3)?;
+        let bn1 = BatchNorm2d::new(ps, &format!("{prefix}bn1"), width)?;
         let expansion = if kind.bottleneck() { 4 } else { 1 };
-        let mut inplanes = 64;
+        let mut inplanes = width;
         let mut blocks = Vec::new();
         for (li, &count) in kind.layers().iter().enumerate() {
-            let planes = 64 << li;
+            let planes = width << li;
             for bi in 0..count {
                 let stride = if li > 0 && bi == 0 { 2 } else { 1 };
                 let name = format!("{prefix}layer{}.{bi}", li + 1);

@@ -276,7 +276,7 @@ impl Trainer {
         });
         let images = self.model.images_tensor(&batch.images, batch.batch_size, batch.height, batch.width)?;
         let loss = profile::time("step.forward", || self.model.loss(&images, &queries))?;
-        let value = loss.to_scalar::<f32>()? as f64;
+        let value = loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
         let iteration = self.step + 1;
         if !value.is_finite() {
             return Err(ModelError::Invalid(format!("the loss became {value} at step {iteration}")));

@@ -4,26 +4,37 @@
 //!
 //! The two paths compute the same functions with sums in other orders (blocked gemm vs
 //! candle's matmul, the generated MLP's gradient through one product `[x ⊙ g, g]ᵀ M`, …), so
-//! they differ by f32 rounding, ≈ 1e-7 relative per op. At this size (32×32 images, batch 4)
-//! the last stage's batch norm normalises over 4 values per channel, which amplifies that to
-//! ≈ 1e-4 in the trunk's features and 4e-4 in the gradients after one step
-//! ([`one_step_gradients_agree`]), and training carries the difference forward: Adam's
-//! first steps are ≈ ±lr whatever the gradient's size, and the run memorises its 8 batches,
-//! where the loss is steep. So the curves agree to 1e-5 at the start and to a few percent
-//! later, not to rounding level; the tolerances below are measured values with room to
-//! spare. The tight check of a wrong gradient is [`one_step_gradients_agree`] (same weights,
-//! same batch, per parameter, naming the layer); this test adds that nothing drifts apart
-//! over a run (state carried between steps: running statistics, Adam's moments).
+//! they differ by rounding, ≈ 1e-7 relative per op in f32 and ≈ 1e-16 in f64.
+//!
+//! In f64 ([`fused_and_candle_kernels_train_identically_in_f64`]) that is the whole story:
+//! the two 200-iteration curves agree to ≈ 1e-10 and the weights to ≈ 1e-8 of how far training
+//! moved them, so any real difference between the paths (a wrong gradient anywhere, state
+//! carried wrongly between steps: running statistics, Adam's moments) would show far above
+//! the tolerance.
+//!
+//! In f32, the production type ([`fused_and_candle_kernels_train_alike_in_f32`]), rounding
+//! does not stay small. At this size (32×32 images, batch 4) the last stage's batch norm
+//! normalises over 4 values per channel, which amplifies it to ≈ 1e-4 in the trunk's
+//! features and 4e-4 in the gradients after one step ([`one_step_gradients_agree`]); Adam's
+//! first steps are ≈ ±lr whatever the gradient's size, so entries whose gradient is at f32
+//! rounding level (≈ 1e-9, against Adam's ε = 1e-8) take steps whose sign the rounding sets;
+//! and the run memorises its 8 batches, where the loss is steep. So the f32 curves agree to
+//! 1e-5 at the start and to a few percent later; the tolerances below are measured values
+//! with room to spare. In f64 the same entries have gradients near 1e-17, which ε damps to
+//! nothing.
 
 use hyperpose_data::{Batch, DataSource, Loader, LoaderConfig, Shape};
 use hyperpose_model::train::Trainer;
-use hyperpose_model::{BackboneKind, HeadConfig, Kernels, ModelConfig, TrainConfig};
+use hyperpose_model::{BackboneKind, HeadConfig, Kernels, ModelConfig, Precision, TrainConfig};
 
 const ITERATIONS: usize = 200;
+/// Iterations of the f32 run: enough to show the curves do not part (the tight check over the
+/// full [`ITERATIONS`] is the f64 run).
+const ITERATIONS_F32: usize = 100;
 /// Iterations per window of the windowed comparison.
 const WINDOW: usize = 20;
-/// Relative tolerance of the first loss (same weights, same batch: rounding only; measured
-/// 1.3e-5).
+/// f32: relative tolerance of the first loss (same weights, same batch: rounding only;
+/// measured 1.3e-5).
 const FIRST_TOL: f64 = 1e-4;
 /// Largest allowed |loss_fused − loss_candle| at any single iteration (losses fall from 4.75 to
 /// ≈ 0.02; measured up to 6.2e-2, on batches where both are ≈ 0.1–0.2).
@@ -38,14 +49,30 @@ const WINDOW_TOL: f64 = 0.1;
 const WEIGHT_TOL: f64 = 0.5;
 
 fn config(kernels: Kernels) -> TrainConfig {
+    config_in(kernels, Precision::F32, ITERATIONS_F32)
+}
+
+/// The trunk's width: torchvision's 64 in f32 (the production layout), 16 in f64, where the
+/// work that scales with the parameter count (Adam, the gradient store) would otherwise make
+/// the 200-iteration run minutes long; every kernel runs the same code at either width.
+fn width(precision: Precision) -> usize {
+    match precision {
+        Precision::F32 => 64,
+        Precision::F64 => 16,
+    }
+}
+
+fn config_in(kernels: Kernels, precision: Precision, iterations: usize) -> TrainConfig {
     TrainConfig {
         model: ModelConfig {
             backbone: BackboneKind::Resnet18,
+            backbone_width: width(precision),
             head: HeadConfig::Hyper { hidden: 32 },
             kernels,
+            precision,
             ..ModelConfig::default()
         },
-        iterations: ITERATIONS as u64,
+        iterations: iterations as u64,
         batch_size: 4,
         image_size: 32,
         queries: 64,
@@ -66,21 +93,18 @@ fn batches(n: usize) -> Vec<Batch> {
     loader.take(n).map(|b| b.unwrap()).collect()
 }
 
-/// (losses, initial and final weights by name).
-type Run = (Vec<f64>, Vec<(String, Vec<f32>, Vec<f32>)>);
+/// (losses, initial and final weights by name, in f64 whatever the run's type).
+type Run = (Vec<f64>, Vec<(String, Vec<f64>, Vec<f64>)>);
 
-fn run(kernels: Kernels, data: &[Batch]) -> Run {
-    let mut t = Trainer::new(config(kernels)).unwrap();
-    let snapshot = |t: &Trainer| -> Vec<(String, Vec<f32>)> {
-        t.model()
-            .params()
-            .trainable()
-            .into_iter()
-            .map(|(n, v)| (n, v.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()))
-            .collect()
+fn run(kernels: Kernels, precision: Precision, iterations: usize, data: &[Batch]) -> Run {
+    let mut t = Trainer::new(config_in(kernels, precision, iterations)).unwrap();
+    let snapshot = |t: &Trainer| -> Vec<(String, Vec<f64>)> {
+        t.model().params().trainable().into_iter().map(|(n, v)| (n, flat64(v.as_tensor()))).collect()
     };
     let init = snapshot(&t);
-    let losses: Vec<f64> = (0..ITERATIONS).map(|i| t.train_step(&data[i % data.len()]).unwrap()).collect();
+    let start = std::time::Instant::now();
+    let losses: Vec<f64> = (0..iterations).map(|i| t.train_step(&data[i % data.len()]).unwrap()).collect();
+    eprintln!("{kernels:?} {precision:?}: {iterations} iterations in {:.1} s", start.elapsed().as_secs_f64());
     let fin = snapshot(&t);
     let weights = init.into_iter().zip(fin).map(|((n, a), (_, b))| (n, a, b)).collect();
     (losses, weights)
@@ -98,21 +122,38 @@ fn flat(t: &candle_core::Tensor) -> Vec<f32> {
     t.flatten_all().unwrap().to_vec1::<f32>().unwrap()
 }
 
-fn l2_diff(a: &[f32], b: &[f32]) -> f64 {
-    a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).powi(2)).sum::<f64>().sqrt()
+fn flat64(t: &candle_core::Tensor) -> Vec<f64> {
+    t.flatten_all().unwrap().to_dtype(candle_core::DType::F64).unwrap().to_vec1::<f64>().unwrap()
+}
+
+fn l2_diff(a: &[f64], b: &[f64]) -> f64 {
+    a.iter().zip(b).map(|(x, y)| (x - y).powi(2)).sum::<f64>().sqrt()
 }
 
 fn max_abs_diff(a: &[f32], b: &[f32]) -> f64 {
     a.iter().zip(b).map(|(x, y)| (*x as f64 - *y as f64).abs()).fold(0.0, f64::max)
 }
 
-#[test]
-fn fused_and_candle_kernels_train_identically() {
+/// Tolerances of one comparison of a fused and a candle run.
+struct Tolerances {
+    /// Relative difference of the first loss.
+    first: f64,
+    /// Largest |loss_fused − loss_candle| at any iteration.
+    loss: f64,
+    /// Largest relative difference of a [`WINDOW`]-iteration mean loss.
+    window: f64,
+    /// Largest ‖w_fused − w_candle‖₂ / ‖w_candle − w_init‖₂ of any parameter tensor.
+    weight: f64,
+}
+
+/// Trains both paths for `iterations` on the same 8 batches and checks the curves and final
+/// weights against `tol`.
+fn compare_runs(precision: Precision, iterations: usize, tol: Tolerances) {
     let data = batches(8);
-    let (lf, wf) = run(Kernels::Fused, &data);
-    let (lc, wc) = run(Kernels::Candle, &data);
+    let (lf, wf) = run(Kernels::Fused, precision, iterations, &data);
+    let (lc, wc) = run(Kernels::Candle, precision, iterations, &data);
     // The run must actually train, or agreeing curves would prove little.
-    let (first, last) = (lc[0], lc[ITERATIONS - WINDOW..].iter().sum::<f64>() / WINDOW as f64);
+    let (first, last) = (lc[0], lc[iterations - WINDOW..].iter().sum::<f64>() / WINDOW as f64);
     assert!(last < 0.5 * first, "candle run did not train: {first:.3} → {last:.3}");
     let mut worst = (0, 0.0);
     for (i, (a, b)) in lf.iter().zip(&lc).enumerate() {
@@ -122,13 +163,13 @@ fn fused_and_candle_kernels_train_identically() {
     }
     let mean = |l: &[f64], w: usize| l[w * WINDOW..(w + 1) * WINDOW].iter().sum::<f64>() / WINDOW as f64;
     let worst_window =
-        (0..ITERATIONS / WINDOW).map(|w| (mean(&lf, w) - mean(&lc, w)).abs() / mean(&lc, w)).fold(0.0, f64::max);
+        (0..iterations / WINDOW).map(|w| (mean(&lf, w) - mean(&lc, w)).abs() / mean(&lc, w)).fold(0.0, f64::max);
     eprintln!(
-        "largest loss difference {:.3e} at iteration {}; of {WINDOW}-iteration means {worst_window:.3e} (relative)",
+        "{precision:?}: largest loss difference {:.3e} at iteration {}; of {WINDOW}-iteration means {worst_window:.3e} (relative)",
         worst.1, worst.0
     );
-    for i in (0..ITERATIONS).step_by(10) {
-        eprintln!("{i:4} fused {:.6} candle {:.6} Δ {:.2e}", lf[i], lc[i], lf[i] - lc[i]);
+    for i in (0..iterations).step_by(10) {
+        eprintln!("{i:4} fused {:.12} candle {:.12} Δ {:.2e}", lf[i], lc[i], lf[i] - lc[i]);
     }
     let mut report = Vec::new();
     for ((name, init, f), (name_c, _, c)) in wf.iter().zip(&wc).filter(|((n, _, _), _)| !gauge(n)) {
@@ -139,11 +180,28 @@ fn fused_and_candle_kernels_train_identically() {
     }
     report.sort_by(|a, b| b.0.total_cmp(&a.0));
     eprintln!("largest relative weight differences: {:?}", &report[..5.min(report.len())]);
-    assert!((lf[0] - lc[0]).abs() < FIRST_TOL * lc[0], "first loss {} (fused) vs {} (candle)", lf[0], lc[0]);
-    assert!(worst.1 < LOSS_TOL, "loss curves part: |Δ| = {:.3e} at iteration {}", worst.1, worst.0);
-    assert!(worst_window < WINDOW_TOL, "{WINDOW}-iteration mean losses differ by {worst_window:.3e} (relative)");
+    let rel_first = (lf[0] - lc[0]).abs() / lc[0];
+    assert!(rel_first < tol.first, "first loss {} (fused) vs {} (candle): {rel_first:.3e}", lf[0], lc[0]);
+    assert!(worst.1 < tol.loss, "loss curves part: |Δ| = {:.3e} at iteration {}", worst.1, worst.0);
+    assert!(worst_window < tol.window, "{WINDOW}-iteration mean losses differ by {worst_window:.3e} (relative)");
     let (rel, name) = &report[0];
-    assert!(*rel < WEIGHT_TOL, "{name}: fused and candle weights differ by {rel:.3e} of the training change");
+    assert!(*rel < tol.weight, "{name}: fused and candle weights differ by {rel:.3e} of the training change");
+}
+
+#[test]
+fn fused_and_candle_kernels_train_alike_in_f32() {
+    compare_runs(
+        Precision::F32,
+        ITERATIONS_F32,
+        Tolerances { first: FIRST_TOL, loss: LOSS_TOL, window: WINDOW_TOL, weight: WEIGHT_TOL },
+    );
+}
+
+/// The tight check: in f64 the two paths' 200-iteration curves and weights agree to rounding
+/// level.
+#[test]
+fn fused_and_candle_kernels_train_identically_in_f64() {
+    compare_runs(Precision::F64, ITERATIONS, Tolerances { first: 1e-12, loss: 1e-8, window: 1e-8, weight: 1e-5 });
 }
 
 /// One step's loss and gradients agree parameter by parameter (the check that names the layer

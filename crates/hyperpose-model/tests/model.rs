@@ -291,3 +291,58 @@ fn ipdf_head_gradients_match_on_the_fused_op() {
         assert!(rel(f, c) < 1e-4, "{n}: gradients differ by {:e}", rel(f, c));
     }
 }
+
+/// An f64 model starts from exactly the f32 model's weights (same seed), evaluates through
+/// every density path (which run in f32), and gives the f32 model's densities.
+#[test]
+fn f64_model_starts_from_the_f32_weights_and_evaluates_like_it() {
+    let heads = [
+        (HeadConfig::Hyper { hidden: 16 }, EmbeddingConfig::default()),
+        (HeadConfig::Ipdf { width: 16, layers: 2 }, EmbeddingConfig::default()),
+        (HeadConfig::Hyper { hidden: 16 }, EmbeddingConfig::Siren { features: 24, omega_0: 30.0, bias: 1.0 }),
+    ];
+    for (head, emb) in heads {
+        let single = small(head.clone(), emb.clone());
+        let double = ModelConfig { precision: hyperpose_model::Precision::F64, ..single.clone() };
+        let (a, b) = (Model::new(&single, &Device::Cpu, 3).unwrap(), Model::new(&double, &Device::Cpu, 3).unwrap());
+        for ((na, pa), (nb, pb)) in a.params().iter().zip(b.params().iter()) {
+            assert_eq!(na, nb);
+            assert_eq!(pb.var.dtype(), DType::F64, "{nb}");
+            let back = pb.var.as_tensor().to_dtype(DType::F32).unwrap().flatten_all().unwrap();
+            assert_eq!(
+                back.to_vec1::<f32>().unwrap(),
+                pa.var.as_tensor().flatten_all().unwrap().to_vec1::<f32>().unwrap()
+            );
+        }
+        check_density(&double);
+        let grid = HopfGrid::new(1).unwrap();
+        let x = images(2, 32, 4);
+        let (la, lb) = (a.log_density_on_grid(&x, &grid).unwrap(), b.log_density_on_grid(&x, &grid).unwrap());
+        let worst = la.iter().flatten().zip(lb.iter().flatten()).map(|(p, q)| (p - q).abs()).fold(0f32, f32::max);
+        assert!(worst < 1e-3, "{head:?}: f32 and f64 densities differ by {worst}");
+    }
+}
+
+/// A narrower trunk has `8 · width` features and trains; a torchvision-width checkpoint does
+/// not load into it, and the error names the tensor.
+#[test]
+fn narrow_backbone_has_fewer_features_and_refuses_full_width_weights() {
+    let full = small(HeadConfig::Hyper { hidden: 16 }, EmbeddingConfig::default());
+    let narrow = ModelConfig { backbone_width: 16, ..full.clone() };
+    let m = Model::new(&narrow, &Device::Cpu, 0).unwrap();
+    let x = images(2, 32, 1);
+    assert_eq!(m.features(&x).unwrap().dims(), &[2, 128]);
+    let few = m.params().trainable_count();
+    let many = Model::new(&full, &Device::Cpu, 0).unwrap().params().trainable_count();
+    assert!(few * 8 < many, "{few} parameters at width 16 against {many} at 64");
+    let q: Vec<[f32; 9]> = so3_grid::uniform_rotations(1, 2 * 8).iter().map(so3_grid::to_row_major_f32).collect();
+    let loss = m.loss(&x, &q).unwrap();
+    let g = loss.backward().unwrap();
+    assert!(m.params().trainable().iter().all(|(_, v)| g.get(v.as_tensor()).is_some()), "every parameter trains");
+    let dir = tmp("narrow");
+    let path = dir.join("weights.safetensors");
+    Model::new(&full, &Device::Cpu, 0).unwrap().save_weights(&path).unwrap();
+    let e = m.load_weights(&path).unwrap_err().to_string();
+    assert!(e.contains("weights.safetensors") && e.contains("backbone.") && e.contains("shape"), "{e}");
+    std::fs::remove_dir_all(dir).unwrap();
+}

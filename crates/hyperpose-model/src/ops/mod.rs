@@ -9,7 +9,7 @@
 //! (convolution, batch norm, max pool) and `tests/ops_head.rs` (generated MLP, hyper-layer
 //! linear, IPDF dense layers).
 //!
-//! They apply to f32 tensors on the CPU when the model's [`Kernels`] is `Fused`; everywhere
+//! They apply to f32 and f64 tensors on the CPU when the model's [`Kernels`] is `Fused`; everywhere
 //! else (CUDA, [`Kernels::Candle`]) the layers use candle's own ops.
 
 use candle_core::{CpuStorage, DType, Device, Layout, Tensor, WithDType};
@@ -25,7 +25,7 @@ pub mod profile;
 
 /// Whether the fused CPU kernels apply to `t` under `kernels`.
 pub fn fused(kernels: Kernels, t: &Tensor) -> bool {
-    kernels == Kernels::Fused && matches!(t.device(), Device::Cpu) && t.dtype() == DType::F32
+    kernels == Kernels::Fused && matches!(t.device(), Device::Cpu) && matches!(t.dtype(), DType::F32 | DType::F64)
 }
 
 /// The forward pass of a three-input fused op, generic over the float type, so that
