@@ -42,8 +42,9 @@ pub struct ModelConfig {
 /// f32 is what every published number uses. f64 runs the same code — the fused kernels and
 /// candle's ops alike — in double precision: rounding then stays near 1e-16, so two
 /// implementations of the network can be compared over a whole training run to rounding
-/// level (`tests/equivalence.rs`), which f32 cannot show. It is about twice as slow and twice
-/// the memory. Evaluation on grids (densities, metrics, plots) always runs in f32.
+/// level (`tests/equivalence.rs`), which f32 cannot show. It is 2–3× slower (ResNet-18 on
+/// 32² images, batch 4: 0.82 against ≈ 0.3 s per step) and takes twice the memory.
+/// Evaluation on grids (densities, metrics, plots) always runs in f32.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]
 pub enum Precision {
