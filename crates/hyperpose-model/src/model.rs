@@ -113,7 +113,7 @@ impl Model {
                 images.len()
             )));
         }
-        Ok(Tensor::from_slice(images, (batch, 3, height, width), self.device())?.to_dtype(self.params.dtype())?)
+        Ok(Tensor::from_slice(images, (batch, 3, height, width), self.device())?)
     }
 
     /// Feature vectors `[B, F]` in evaluation mode (batch norm with running statistics).
@@ -130,6 +130,11 @@ impl Model {
         Ok(self.backbone.forward(&images.to_dtype(self.params.dtype())?, train)?)
     }
 
+    /// The embedded queries in the model's float type (the embeddings compute in f32).
+    fn embed(&self, rotations: &[[f32; 9]], shape: &[usize]) -> candle_core::Result<Tensor> {
+        self.embedding.embed(rotations, shape, self.device())?.to_dtype(self.params.dtype())
+    }
+
     /// Logits `[B, Q]` of `B·Q` row-major query rotations (image-major) given features `[B, F]`.
     pub fn logits(&self, features: &Tensor, queries: &[[f32; 9]]) -> Result<Tensor> {
         let b = features.dim(0)?;
@@ -137,9 +142,7 @@ impl Model {
             return Err(ModelError::Invalid(format!("{} queries for {b} images", queries.len())));
         }
         let q = queries.len() / b;
-        let emb = crate::ops::profile::time("phase.embedding", || {
-            self.embedding.embed(queries, &[b, q], self.device())?.to_dtype(self.params.dtype())
-        })?;
+        let emb = crate::ops::profile::time("phase.embedding", || self.embed(queries, &[b, q]))?;
         let _g = crate::ops::profile::scope("phase.head_forward");
         Ok(self.head.logits(features, &emb)?)
     }
@@ -261,7 +264,7 @@ impl Model {
         let b = features.dim(0)?;
         let mut out = vec![Vec::with_capacity(rotations.len()); b];
         for chunk in rotations.chunks(GENERIC_CHUNK) {
-            let emb = self.embedding.embed(chunk, &[1, chunk.len()], self.device())?.to_dtype(self.params.dtype())?;
+            let emb = self.embed(chunk, &[1, chunk.len()])?;
             for (i, o) in out.iter_mut().enumerate() {
                 let f = features.narrow(0, i, 1)?;
                 let l = self.head.logits(&f, &emb)?.squeeze(0)?.to_device(&Device::Cpu)?;
