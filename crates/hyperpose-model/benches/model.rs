@@ -34,6 +34,7 @@ fn main() {
         let queries: usize = std::env::var("HYPERPOSE_QUERIES").ok().and_then(|q| q.parse().ok()).unwrap_or(4096);
         let t = train_step(&TrainStepBench {
             backbone: BackboneKind::Resnet18,
+            width: hyperpose_model::resnet::TORCHVISION_WIDTH,
             size: 64,
             batch: 16,
             queries,

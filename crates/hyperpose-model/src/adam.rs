@@ -51,6 +51,8 @@ enum Moments {
 /// The optimiser: parameters, their moments and the step count.
 pub struct Adam {
     params: Vec<(String, Var)>,
+    /// Per-parameter multiplier of the step's learning rate ([`Adam::set_lr_scale`]).
+    lr_scales: Vec<f64>,
     moments: Vec<Moments>,
     step: u64,
     cfg: AdamConfig,
@@ -134,7 +136,23 @@ impl Adam {
                 })
             })
             .collect::<Result<Vec<_>>>()?;
-        Ok(Adam { params, moments, step: 0, cfg })
+        let lr_scales = vec![1.0; params.len()];
+        Ok(Adam { params, lr_scales, moments, step: 0, cfg })
+    }
+
+    /// Trains the parameters whose names start with `prefix` at `scale` times the learning
+    /// rate given to each step (a parameter group, as PyTorch's optimisers have); returns how
+    /// many parameters that covers. The scale is not part of the optimiser's state: a resumed
+    /// run sets it again from its configuration.
+    pub fn set_lr_scale(&mut self, prefix: &str, scale: f64) -> usize {
+        let mut n = 0;
+        for ((name, _), s) in self.params.iter().zip(self.lr_scales.iter_mut()) {
+            if name.starts_with(prefix) {
+                *s = scale;
+                n += 1;
+            }
+        }
+        n
     }
 
     /// Number of steps taken.
@@ -177,8 +195,9 @@ impl Adam {
         let t = self.step as i32;
         let bc1 = 1.0 - self.cfg.beta1.powi(t);
         let bc2 = 1.0 - self.cfg.beta2.powi(t);
-        for ((_, var), mom) in self.params.iter().zip(self.moments.iter_mut()) {
+        for (((_, var), mom), &lr_scale) in self.params.iter().zip(self.moments.iter_mut()).zip(&self.lr_scales) {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let lr = lr * lr_scale;
             match mom {
                 Moments::Cpu(m, v) => {
                     crate::ops::conv::with_slice::<f32, _>(g, "adam", |gs| {
@@ -304,6 +323,44 @@ mod tests {
         let worst = got.iter().zip(&p).map(|(a, b)| (*a as f64 - b).abs()).fold(0.0, f64::max);
         assert!(worst < 1e-5, "max deviation {worst}");
         assert_eq!(adam.step_count(), 3);
+    }
+
+    /// A parameter group's scale multiplies its learning rate on both paths (fused f32 and
+    /// generic f64), and only for the names under the prefix.
+    #[test]
+    fn lr_scale_multiplies_the_step_of_its_group_only() {
+        for dtype in [DType::F32, DType::F64] {
+            let n = 64;
+            let make = || Var::from_vec((0..n).map(|i| (i as f64 * 0.3).sin()).collect::<Vec<f64>>(), n, &Device::Cpu);
+            let (a, b, c) = (make().unwrap(), make().unwrap(), make().unwrap());
+            let vars = [&a, &b, &c].map(|v| Var::from_tensor(&v.as_tensor().to_dtype(dtype).unwrap()).unwrap());
+            let names = ["backbone.conv1.weight", "head.w1.weight", "head.w2.weight"];
+            let params = names.iter().zip(&vars).map(|(n, v)| (n.to_string(), v.clone())).collect();
+            let mut adam = Adam::new(params, AdamConfig::default()).unwrap();
+            assert_eq!(adam.set_lr_scale("head.", 0.25), 2);
+            let before: Vec<Vec<f64>> =
+                vars.iter().map(|v| v.as_tensor().to_dtype(DType::F64).unwrap().to_vec1().unwrap()).collect();
+            // The same loss on each parameter, so that unscaled they would move alike.
+            let loss = vars
+                .iter()
+                .map(|v| v.as_tensor().sqr().unwrap().sum_all().unwrap())
+                .reduce(|x, y| (x + y).unwrap())
+                .unwrap();
+            adam.step(&loss.backward().unwrap(), 1e-2).unwrap();
+            let moved: Vec<f64> = vars
+                .iter()
+                .zip(&before)
+                .map(|(v, b)| {
+                    let after: Vec<f64> = v.as_tensor().to_dtype(DType::F64).unwrap().to_vec1().unwrap();
+                    after.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0.0, f64::max)
+                })
+                .collect();
+            // Adam's first step moves each weight by lr · g/(|g| + ε) ≈ lr.
+            assert!((moved[0] - 1e-2).abs() < 1e-6, "{dtype:?}: unscaled step {}", moved[0]);
+            for m in &moved[1..] {
+                assert!((m - 0.25e-2).abs() < 1e-6, "{dtype:?}: scaled step {m} against {}", moved[0]);
+            }
+        }
     }
 
     /// The generic path (here an f64 parameter on the CPU; on CUDA every parameter) does the

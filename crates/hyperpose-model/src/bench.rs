@@ -32,6 +32,9 @@ pub fn median(xs: &[f64]) -> f64 {
 pub struct TrainStepBench {
     /// Backbone.
     pub backbone: BackboneKind,
+    /// Channels of the backbone's first stage ([`crate::resnet::TORCHVISION_WIDTH`] for
+    /// torchvision's ResNet; `ModelConfig::backbone_width`).
+    pub width: usize,
     /// Image side.
     pub size: usize,
     /// Batch size.
@@ -53,7 +56,13 @@ pub fn train_step(b: &TrainStepBench) -> Result<Vec<f64>> {
 
 fn bench_config(b: &TrainStepBench, kernels: Kernels) -> TrainConfig {
     TrainConfig {
-        model: ModelConfig { backbone: b.backbone, head: b.head.clone(), kernels, ..ModelConfig::default() },
+        model: ModelConfig {
+            backbone: b.backbone,
+            backbone_width: b.width,
+            head: b.head.clone(),
+            kernels,
+            ..ModelConfig::default()
+        },
         batch_size: b.batch,
         image_size: b.size,
         queries: b.queries,

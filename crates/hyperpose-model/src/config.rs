@@ -161,6 +161,12 @@ pub struct TrainConfig {
     /// Adam update; `None` (the default, as in the paper) leaves it alone. The norm is
     /// computed every step either way: a non-finite one stops the run.
     pub grad_clip: Option<f64>,
+    /// The head's parameters (`head.*`) train at `lr · head_lr_scale`, the backbone at `lr`.
+    /// 1 (the default, as in the paper) trains everything alike. Why a knob: a generated
+    /// weight is a sum over the F image features, so one Adam step, which moves every
+    /// hyper-layer weight by about `lr`, moves a generated weight by up to `F · lr`
+    /// (docs/results.md, experiment #13).
+    pub head_lr_scale: f64,
 }
 
 /// Kind of dataset at [`TrainConfig::data`].
@@ -201,6 +207,7 @@ impl Default for TrainConfig {
             eval_images_per_shape: 4,
             eval_grid_level: 3,
             grad_clip: None,
+            head_lr_scale: 1.0,
         }
     }
 }
@@ -256,6 +263,9 @@ impl TrainConfig {
             if !(c.is_finite() && c > 0.0) {
                 return bad(format!("grad_clip must be a positive number (or left out), got {c}"));
             }
+        }
+        if !(self.head_lr_scale.is_finite() && self.head_lr_scale > 0.0) {
+            return bad(format!("head_lr_scale must be a positive number, got {}", self.head_lr_scale));
         }
         if self.log_every == 0 {
             return bad("log_every must be at least 1".into());
@@ -344,6 +354,12 @@ mod tests {
         let e = TrainConfig::from_toml("grad_clipp = 1.0\n", p).unwrap_err().to_string();
         assert!(e.contains("grad_clipp"), "{e}");
         assert_eq!(TrainConfig::from_toml("grad_clip = 2.5\n", p).unwrap().grad_clip, Some(2.5));
+        assert_eq!(TrainConfig::from_toml("", p).unwrap().head_lr_scale, 1.0);
+        assert_eq!(TrainConfig::from_toml("head_lr_scale = 0.25\n", p).unwrap().head_lr_scale, 0.25);
+        for bad in ["0.0", "-1.0", "nan", "inf"] {
+            let e = TrainConfig::from_toml(&format!("head_lr_scale = {bad}\n"), p).unwrap_err().to_string();
+            assert!(e.contains("bad.toml") && e.contains("head_lr_scale must be a positive number"), "{bad}: {e}");
+        }
     }
 
     #[test]

@@ -212,7 +212,10 @@ impl Trainer {
         if let Some(w) = &cfg.backbone_weights {
             model.load_backbone_weights(w)?;
         }
-        let adam = Adam::new(model.params().trainable(), AdamConfig::default())?;
+        let mut adam = Adam::new(model.params().trainable(), AdamConfig::default())?;
+        if cfg.head_lr_scale != 1.0 {
+            adam.set_lr_scale("head.", cfg.head_lr_scale);
+        }
         let grid = match cfg.query_mode {
             QueryMode::Random => None,
             QueryMode::Grid => {

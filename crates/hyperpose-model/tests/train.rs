@@ -224,6 +224,39 @@ fn gradient_clipping_takes_effect() {
     assert_eq!(loose, free, "a bound above the norm changes nothing");
 }
 
+#[test]
+fn head_lr_scale_slows_the_head_and_leaves_the_backbone() {
+    let batch = Loader::new(
+        DataSource::Synthetic { shapes: vec![Shape::Cube], seed: 1 },
+        LoaderConfig { batch_size: 2, image_size: 32, seed: 1, shuffle_buffer: 0, workers: 1, start_batch: 0 },
+    )
+    .unwrap()
+    .next()
+    .unwrap()
+    .unwrap();
+    // Largest change of two parameters over one step: Adam's first step moves a weight with a
+    // non-zero gradient by ≈ its learning rate.
+    let moved = |scale: f64| {
+        let cfg = TrainConfig { head_lr_scale: scale, warmup: 0, lr: 1e-3, ..tiny(10) };
+        let mut t = Trainer::new(cfg).unwrap();
+        let names = ["backbone.conv1.weight", "head.w1.weight"];
+        let read = |t: &Trainer, n: &str| -> Vec<f32> {
+            t.model().params().get(n).unwrap().var.as_tensor().flatten_all().unwrap().to_vec1().unwrap()
+        };
+        let before: Vec<Vec<f32>> = names.iter().map(|n| read(&t, n)).collect();
+        t.train_step(&batch).unwrap();
+        names
+            .iter()
+            .zip(&before)
+            .map(|(n, b)| read(&t, n).iter().zip(b).map(|(x, y)| (x - y).abs() as f64).fold(0.0, f64::max))
+            .collect::<Vec<f64>>()
+    };
+    let (full, slow) = (moved(1.0), moved(0.1));
+    assert!((full[0] - 1e-3).abs() < 1e-4 && (full[1] - 1e-3).abs() < 1e-4, "{full:?}");
+    assert!((slow[0] - full[0]).abs() < 1e-6, "the backbone keeps lr: {slow:?} against {full:?}");
+    assert!((slow[1] - 1e-4).abs() < 1e-5, "the head trains at lr / 10: {slow:?}");
+}
+
 /// Corrupt run folders: every file a resume or a load reads, damaged, is an error naming
 /// that file (never a panic).
 #[test]

@@ -20,6 +20,10 @@ pub enum What {
         /// Backbone (resnet18, resnet34, resnet50, resnet101).
         #[arg(long, default_value = "resnet18")]
         backbone: String,
+        /// Channels of the backbone's first stage (64 is torchvision's ResNet; the model
+        /// config's `backbone_width`).
+        #[arg(long, default_value_t = hyperpose_model::resnet::TORCHVISION_WIDTH)]
+        backbone_width: usize,
         /// Image side in pixels.
         #[arg(long, default_value_t = 64)]
         size: usize,
@@ -66,7 +70,7 @@ pub enum What {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let (times, extra) = match args.what {
         What::Quality(a) => return super::quality::run(a),
-        What::TrainStep { backbone, size, batch, queries, head, runs, device, kernels, profile } => {
+        What::TrainStep { backbone, backbone_width, size, batch, queries, head, runs, device, kernels, profile } => {
             let backbone = BackboneKind::parse(&backbone)
                 .ok_or_else(|| anyhow::anyhow!("--backbone {backbone}: expected resnet18/34/50/101"))?;
             let head_cfg = match head.as_str() {
@@ -79,7 +83,8 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 "candle" => Kernels::Candle,
                 other => anyhow::bail!("--kernels {other}: expected fused or candle"),
             };
-            let b = TrainStepBench { backbone, size, batch, queries, head: head_cfg, runs, device };
+            let b =
+                TrainStepBench { backbone, width: backbone_width, size, batch, queries, head: head_cfg, runs, device };
             let t = if profile {
                 let (t, lines) = train_step_profile(&b, kernels_cfg)?;
                 for l in lines {
@@ -91,7 +96,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             };
             (
                 t,
-                serde_json::json!({"bench": "train-step", "backbone": format!("{backbone:?}").to_lowercase(), "size": size, "batch": batch, "queries": queries, "head": head, "kernels": kernels, "profile": profile}),
+                serde_json::json!({"bench": "train-step", "backbone": format!("{backbone:?}").to_lowercase(), "backbone_width": backbone_width, "size": size, "batch": batch, "queries": queries, "head": head, "kernels": kernels, "profile": profile}),
             )
         }
         What::Density { level, runs, device } => {

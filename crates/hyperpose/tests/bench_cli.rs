@@ -1,0 +1,32 @@
+//! `hyperpose bench train-step`: the step benchmark's flags reach the model it times, and a
+//! bad value is a clear error rather than a panic.
+
+use std::process::{Command, Output};
+
+fn hyperpose(args: &[&str]) -> Output {
+    Command::new(env!("CARGO_BIN_EXE_hyperpose")).args(args).output().expect("the hyperpose binary runs")
+}
+
+const TINY: [&str; 10] = ["bench", "train-step", "--size", "32", "--batch", "2", "--queries", "8", "--runs", "1"];
+
+#[test]
+fn train_step_times_a_narrow_backbone_and_says_so() {
+    let o = hyperpose(&[&TINY[..], &["--backbone-width", "8"]].concat());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let line = String::from_utf8(o.stdout).unwrap();
+    let v: serde_json::Value = serde_json::from_str(line.trim()).expect("one JSON line");
+    assert_eq!(v["backbone_width"], 8);
+    assert_eq!(v["size"], 32);
+    let runs = v["runs_s"].as_array().expect("runs_s");
+    assert_eq!(runs.len(), 1);
+    assert!(v["median_s"].as_f64().unwrap() > 0.0);
+}
+
+#[test]
+fn train_step_refuses_a_zero_width_backbone() {
+    let o = hyperpose(&[&TINY[..], &["--backbone-width", "0"]].concat());
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("backbone_width must be at least 1"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
