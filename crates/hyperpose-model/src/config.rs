@@ -165,7 +165,7 @@ pub struct TrainConfig {
     /// 1 (the default, as in the paper) trains everything alike. Why a knob: a generated
     /// weight is a sum over the F image features, so one Adam step, which moves every
     /// hyper-layer weight by about `lr`, moves a generated weight by up to `F · lr`
-    /// (docs/results.md, experiment #13).
+    /// (docs/results.md, experiments #14 and #16).
     pub head_lr_scale: f64,
 }
 
