@@ -32,6 +32,9 @@ fn shipped_configs_parse_with_the_papers_settings() {
         (BackboneKind::Resnet18, 64, 16, 4096)
     );
     assert_eq!(cpu.effective_warmup(), 100);
+    let lite = config("symsol1-lite-cpu.toml");
+    assert_eq!((lite.model.backbone_width, lite.queries, lite.lr, lite.image_size), (32, 1024, 3e-4, 64));
+    assert!((lite.lr * lite.head_lr_scale - 1e-4).abs() < 1e-12, "the head trains at 1e-4");
     let ipdf = config("symsol1-ipdf.toml");
     assert_eq!(ipdf.model.head, HeadConfig::Ipdf { width: 256, layers: 4 });
     assert_eq!(ipdf.model.embedding.dim(), 54);
