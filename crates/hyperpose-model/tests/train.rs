@@ -49,18 +49,28 @@ fn train_writes_a_complete_loadable_run_folder() {
     std::fs::remove_dir_all(dir).unwrap();
 }
 
-/// A few dozen iterations cannot learn poses of fresh renders, but they must fit a fixed batch
-/// of rendered cubes: the loss of the repeated batch falls far below the uniform ln 64.
-#[test]
-fn repeated_batch_of_rendered_cubes_is_learned() {
-    let batch = Loader::new(
+/// The first batch of 32² cube renders (seed 1).
+fn cube_batch(batch_size: usize) -> hyperpose_data::Batch {
+    Loader::new(
         DataSource::Synthetic { shapes: vec![Shape::Cube], seed: 1 },
-        LoaderConfig { batch_size: 4, image_size: 32, seed: 1, shuffle_buffer: 0, workers: 1, start_batch: 0 },
+        LoaderConfig { batch_size, image_size: 32, seed: 1, shuffle_buffer: 0, workers: 1, start_batch: 0 },
     )
     .unwrap()
     .next()
     .unwrap()
-    .unwrap();
+    .unwrap()
+}
+
+/// A parameter's values, flattened.
+fn weights(t: &Trainer, name: &str) -> Vec<f32> {
+    t.model().params().get(name).unwrap().var.as_tensor().flatten_all().unwrap().to_vec1().unwrap()
+}
+
+/// A few dozen iterations cannot learn poses of fresh renders, but they must fit a fixed batch
+/// of rendered cubes: the loss of the repeated batch falls far below the uniform ln 64.
+#[test]
+fn repeated_batch_of_rendered_cubes_is_learned() {
+    let batch = cube_batch(4);
     let mut cfg = tiny(1000);
     cfg.lr = 1e-4;
     let mut t = Trainer::new(cfg).unwrap();
@@ -197,25 +207,15 @@ fn resume_between_metrics_lines_keeps_the_running_mean() {
 /// the weights far less than without (Adam's ε makes its step shrink with the gradient).
 #[test]
 fn gradient_clipping_takes_effect() {
-    let batch = Loader::new(
-        DataSource::Synthetic { shapes: vec![Shape::Cube], seed: 1 },
-        LoaderConfig { batch_size: 2, image_size: 32, seed: 1, shuffle_buffer: 0, workers: 1, start_batch: 0 },
-    )
-    .unwrap()
-    .next()
-    .unwrap()
-    .unwrap();
+    let batch = cube_batch(2);
     let moved = |clip: Option<f64>| {
         let cfg = TrainConfig { grad_clip: clip, warmup: 0, lr: 1e-3, ..tiny(10) };
         let mut t = Trainer::new(cfg).unwrap();
         let name =
             t.model().params().iter().find(|(n, p)| p.trainable && n.ends_with("conv1.weight")).unwrap().0.clone();
-        let name = name.as_str();
-        let before: Vec<f32> =
-            t.model().params().get(name).unwrap().var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        let before = weights(&t, &name);
         t.train_step(&batch).unwrap();
-        let after: Vec<f32> =
-            t.model().params().get(name).unwrap().var.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+        let after = weights(&t, &name);
         before.iter().zip(&after).map(|(x, y)| (x - y).abs() as f64).fold(0.0, f64::max)
     };
     let (free, clipped, loose) = (moved(None), moved(Some(1e-9)), moved(Some(1e9)));
@@ -226,29 +226,19 @@ fn gradient_clipping_takes_effect() {
 
 #[test]
 fn head_lr_scale_slows_the_head_and_leaves_the_backbone() {
-    let batch = Loader::new(
-        DataSource::Synthetic { shapes: vec![Shape::Cube], seed: 1 },
-        LoaderConfig { batch_size: 2, image_size: 32, seed: 1, shuffle_buffer: 0, workers: 1, start_batch: 0 },
-    )
-    .unwrap()
-    .next()
-    .unwrap()
-    .unwrap();
+    let batch = cube_batch(2);
     // Largest change of two parameters over one step: Adam's first step moves a weight with a
     // non-zero gradient by ≈ its learning rate.
     let moved = |scale: f64| {
         let cfg = TrainConfig { head_lr_scale: scale, warmup: 0, lr: 1e-3, ..tiny(10) };
         let mut t = Trainer::new(cfg).unwrap();
         let names = ["backbone.conv1.weight", "head.w1.weight"];
-        let read = |t: &Trainer, n: &str| -> Vec<f32> {
-            t.model().params().get(n).unwrap().var.as_tensor().flatten_all().unwrap().to_vec1().unwrap()
-        };
-        let before: Vec<Vec<f32>> = names.iter().map(|n| read(&t, n)).collect();
+        let before: Vec<Vec<f32>> = names.iter().map(|n| weights(&t, n)).collect();
         t.train_step(&batch).unwrap();
         names
             .iter()
             .zip(&before)
-            .map(|(n, b)| read(&t, n).iter().zip(b).map(|(x, y)| (x - y).abs() as f64).fold(0.0, f64::max))
+            .map(|(n, b)| weights(&t, n).iter().zip(b).map(|(x, y)| (x - y).abs() as f64).fold(0.0, f64::max))
             .collect::<Vec<f64>>()
     };
     let (full, slow) = (moved(1.0), moved(0.1));
