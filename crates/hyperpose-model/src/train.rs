@@ -213,9 +213,7 @@ impl Trainer {
             model.load_backbone_weights(w)?;
         }
         let mut adam = Adam::new(model.params().trainable(), AdamConfig::default())?;
-        if cfg.head_lr_scale != 1.0 {
-            adam.set_lr_scale("head.", cfg.head_lr_scale);
-        }
+        adam.set_lr_scale("head.", cfg.head_lr_scale);
         let grid = match cfg.query_mode {
             QueryMode::Random => None,
             QueryMode::Grid => {
