@@ -331,9 +331,10 @@ mod tests {
     fn lr_scale_multiplies_the_step_of_its_group_only() {
         for dtype in [DType::F32, DType::F64] {
             let n = 64;
-            let make = || Var::from_vec((0..n).map(|i| (i as f64 * 0.3).sin()).collect::<Vec<f64>>(), n, &Device::Cpu);
-            let (a, b, c) = (make().unwrap(), make().unwrap(), make().unwrap());
-            let vars = [&a, &b, &c].map(|v| Var::from_tensor(&v.as_tensor().to_dtype(dtype).unwrap()).unwrap());
+            let start = Tensor::from_vec((0..n).map(|i| (i as f64 * 0.3).sin()).collect::<Vec<f64>>(), n, &Device::Cpu)
+                .and_then(|t| t.to_dtype(dtype))
+                .unwrap();
+            let vars = [(); 3].map(|_| Var::from_tensor(&start).unwrap());
             let names = ["backbone.conv1.weight", "head.w1.weight", "head.w2.weight"];
             let params = names.iter().zip(&vars).map(|(n, v)| (n.to_string(), v.clone())).collect();
             let mut adam = Adam::new(params, AdamConfig::default()).unwrap();
