@@ -97,11 +97,14 @@ pub fn plan(cfg: &TrainConfig, budget_seconds: f64, probe_steps: usize) -> Resul
 pub struct BudgetSummary {
     /// Iterations completed.
     pub steps: u64,
-    /// Iterations the schedule was planned for (`cfg.iterations`).
+    /// Iterations the schedule was first planned for (`cfg.iterations`).
     pub planned: u64,
+    /// Iterations the schedule was last planned for: `planned`, or what re-planning from
+    /// the measured rate made of it.
+    pub scheduled: u64,
     /// Wall-clock seconds of the training loop (data loading and checkpoints included).
     pub seconds: f64,
-    /// The budget ran out before `planned` iterations (the machine was slower than the
+    /// The budget ran out before `scheduled` iterations (the machine was slower than the
     /// probe said); the learning rate then never finished its decay.
     pub stopped_at_budget: bool,
     /// Loss of every iteration, in order.
@@ -187,6 +190,7 @@ pub fn train_within(
     Ok(BudgetSummary {
         steps: trainer.step(),
         planned,
+        scheduled: end,
         seconds: start.elapsed().as_secs_f64(),
         stopped_at_budget,
         losses,
@@ -243,14 +247,14 @@ mod tests {
         let _ = std::fs::remove_dir_all(&dir);
         // No budget: every planned iteration, in chunks of checkpoint_every.
         let full = train_within(tiny(5), &dir.join("full"), None, None, &TrainOptions::default()).unwrap();
-        assert_eq!((full.steps, full.planned, full.stopped_at_budget), (5, 5, false));
+        assert_eq!((full.steps, full.planned, full.scheduled, full.stopped_at_budget), (5, 5, 5, false));
         assert_eq!(full.losses.len(), 5);
         assert!(dir.join("full").join(STATE_FILE).is_file());
         // A budget far too small for the plan: the first chunk runs, then the clock stops it.
         let cut = train_within(tiny(1000), &dir.join("cut"), Some(1e-3), None, &TrainOptions::default()).unwrap();
         assert!(cut.stopped_at_budget, "{cut:?}");
         assert_eq!(cut.steps, 2, "only the first chunk fits");
-        assert_eq!(cut.planned, 1000);
+        assert_eq!((cut.planned, cut.scheduled), (1000, 1000), "no re-planning without a cap");
         // The folder is a checkpoint at the step reached.
         let state: serde_json::Value =
             serde_json::from_slice(&std::fs::read(dir.join("cut").join(STATE_FILE)).unwrap()).unwrap();

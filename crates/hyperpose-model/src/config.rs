@@ -26,6 +26,13 @@ pub struct ModelConfig {
     /// Subtract the ImageNet mean and divide by its standard deviation first (what
     /// torchvision's pretrained weights expect).
     pub imagenet_normalize: bool,
+    /// Standardise the pooled features with a batch norm before the head (`head.feature_norm`:
+    /// running statistics only, no learnable scale or shift, which the hyper-layer's weights
+    /// and biases already provide). After the trunk's last ReLU every feature is positive, so
+    /// without it every generated weight is a sum of `F` positive terms and one Adam step on
+    /// the hyper-layer moves it about `F` times further than a centred input would
+    /// (docs/results.md, experiment #20). Off by default: checkpoints without it stay loadable.
+    pub feature_norm: bool,
     /// The head.
     pub head: HeadConfig,
     /// The query embedding.
@@ -83,6 +90,7 @@ impl Default for ModelConfig {
             backbone: BackboneKind::Resnet18,
             backbone_width: crate::resnet::TORCHVISION_WIDTH,
             imagenet_normalize: true,
+            feature_norm: false,
             head: HeadConfig::default(),
             embedding: EmbeddingConfig::default(),
             kernels: Kernels::default(),
@@ -244,6 +252,10 @@ impl TrainConfig {
         if self.batch_size == 0 {
             return bad("batch_size must be at least 1".into());
         }
+        if self.model.feature_norm && self.batch_size < 2 {
+            // One image's batch statistics are the image itself: every feature would be 0.
+            return bad("model.feature_norm needs batch_size of at least 2".into());
+        }
         if self.eval_grid_level > so3_grid::MAX_LEVEL {
             return bad(format!("eval_grid_level must be 0 to {}, got {}", so3_grid::MAX_LEVEL, self.eval_grid_level));
         }
@@ -339,6 +351,9 @@ mod tests {
         assert!(e.contains("bad.toml") && e.contains("iterashuns"), "{e}");
         let e = TrainConfig::from_toml("batch_size = 0\n", p).unwrap_err().to_string();
         assert!(e.contains("bad.toml") && e.contains("batch_size"), "{e}");
+        let e = TrainConfig::from_toml("batch_size = 1\n[model]\nfeature_norm = true\n", p).unwrap_err().to_string();
+        assert!(e.contains("bad.toml") && e.contains("feature_norm needs batch_size"), "{e}");
+        assert!(TrainConfig::from_toml("batch_size = 2\n[model]\nfeature_norm = true\n", p).is_ok());
         let e = TrainConfig::from_toml("[model]\nbackbone_width = 0\n", p).unwrap_err().to_string();
         assert!(e.contains("bad.toml") && e.contains("backbone_width"), "{e}");
         let e = TrainConfig::from_toml("[model]\nprecision = \"f16\"\n", p).unwrap_err().to_string();

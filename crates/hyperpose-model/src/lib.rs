@@ -56,5 +56,5 @@ pub use config::{DataFormat, Kernels, ModelConfig, Precision, QueryMode, TrainCo
 pub use embedding::{EmbeddingConfig, PositionalFormConfig};
 pub use error::{ModelError, Result};
 pub use head::HeadConfig;
-pub use model::{Model, BACKBONE_PREFIX};
+pub use model::{Model, BACKBONE_PREFIX, FEATURE_NORM};
 pub use resnet::BackboneKind;

@@ -13,10 +13,13 @@ use crate::embedding::Embedding;
 use crate::error::{ModelError, Result};
 use crate::head::Head;
 use crate::params::ParamStore;
-use crate::resnet::{load_torchvision, ResNet};
+use crate::resnet::{load_torchvision, BatchNorm2d, ResNet};
 
 /// Prefix of the backbone's parameters in our checkpoints (the rest is torchvision's name).
 pub const BACKBONE_PREFIX: &str = "backbone.";
+
+/// Name of the feature batch norm's running statistics ([`ModelConfig::feature_norm`]).
+pub const FEATURE_NORM: &str = "head.feature_norm";
 
 /// Rotations per chunk of the generic (candle-op) grid evaluation: `[chunk × 256]` hidden
 /// activations are 16 MB.
@@ -28,6 +31,7 @@ pub struct Model {
     cfg: ModelConfig,
     params: ParamStore,
     backbone: ResNet,
+    feature_norm: Option<BatchNorm2d>,
     head: Head,
     embedding: Embedding,
 }
@@ -50,14 +54,15 @@ impl Model {
             cfg.kernels,
         )?;
         let embedding = Embedding::new(&mut params, &cfg.embedding)?;
-        let head = Head::new(
-            &mut params,
-            &cfg.head,
-            cfg.backbone.feature_dim_at(cfg.backbone_width),
-            embedding.dim(),
-            cfg.kernels,
-        )?;
-        Ok(Model { cfg: cfg.clone(), params, backbone, head, embedding })
+        let feat_dim = cfg.backbone.feature_dim_at(cfg.backbone_width);
+        let head = Head::new(&mut params, &cfg.head, feat_dim, embedding.dim(), cfg.kernels)?;
+        // Created last: it draws nothing from the seeded generator, and models without it
+        // keep their exact initial weights.
+        let feature_norm = match cfg.feature_norm {
+            true => Some(BatchNorm2d::standardize(&mut params, FEATURE_NORM, feat_dim)?),
+            false => None,
+        };
+        Ok(Model { cfg: cfg.clone(), params, backbone, feature_norm, head, embedding })
     }
 
     /// Loads a run folder written by training: its `state.json` (configuration) and
@@ -127,7 +132,14 @@ impl Model {
         if dims.len() != 4 || dims[1] != 3 || dims[0] == 0 {
             return Err(ModelError::Invalid(format!("images must be [B, 3, H, W], got {dims:?}")));
         }
-        Ok(self.backbone.forward(&images.to_dtype(self.params.dtype())?, train)?)
+        let f = self.backbone.forward(&images.to_dtype(self.params.dtype())?, train)?;
+        match &self.feature_norm {
+            Some(bn) => {
+                let (b, c) = f.dims2()?;
+                Ok(bn.forward_k(&f.reshape((b, c, 1, 1))?, train, self.cfg.kernels)?.reshape((b, c))?)
+            }
+            None => Ok(f),
+        }
     }
 
     /// The embedded queries in the model's float type (the embeddings compute in f32).

@@ -93,6 +93,26 @@ impl BatchNorm2d {
         Ok(BatchNorm2d { weight, bias, running_mean, running_var })
     }
 
+    /// A batch norm that only standardises: running statistics under `name`, a constant unit
+    /// scale and zero shift (no trainable parameters).
+    pub fn standardize(ps: &mut ParamStore, name: &str, c: usize) -> Result<Self> {
+        ps.create(&format!("{name}.running_mean"), &[c], Init::Const(0.0), false)?;
+        ps.create(&format!("{name}.running_var"), &[c], Init::Const(1.0), false)?;
+        let running_mean = ps.get(&format!("{name}.running_mean")).expect("just created").var.clone();
+        let running_var = ps.get(&format!("{name}.running_var")).expect("just created").var.clone();
+        let weight = Tensor::ones(c, ps.dtype(), ps.device())?;
+        let bias = Tensor::zeros(c, ps.dtype(), ps.device())?;
+        Ok(BatchNorm2d { weight, bias, running_mean, running_var })
+    }
+
+    /// [`BatchNorm2d::forward`] through the fused CPU kernel where `kernels` allows it.
+    pub fn forward_k(&self, x: &Tensor, train: bool, kernels: Kernels) -> CResult<Tensor> {
+        if ops::fused(kernels, x) {
+            return self.forward_fused(x, train, None, false);
+        }
+        self.forward(x, train)
+    }
+
     /// `relu(bn(x) + residual)` (each part optional) with the fused CPU kernel; training mode
     /// updates the running statistics as [`BatchNorm2d::forward`] does.
     fn forward_fused(&self, x: &Tensor, train: bool, residual: Option<&Tensor>, relu: bool) -> CResult<Tensor> {

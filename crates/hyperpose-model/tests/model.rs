@@ -4,7 +4,7 @@ use std::collections::HashMap;
 
 use candle_core::{DType, Device, Tensor};
 use hyperpose_model::embedding::EmbeddingConfig;
-use hyperpose_model::{BackboneKind, HeadConfig, Model, ModelConfig, ModelError, BACKBONE_PREFIX};
+use hyperpose_model::{BackboneKind, HeadConfig, Model, ModelConfig, ModelError, BACKBONE_PREFIX, FEATURE_NORM};
 use so3_grid::HopfGrid;
 
 fn small(head: HeadConfig, embedding: EmbeddingConfig) -> ModelConfig {
@@ -345,4 +345,71 @@ fn narrow_backbone_has_fewer_features_and_refuses_full_width_weights() {
     let e = m.load_weights(&path).unwrap_err().to_string();
     assert!(e.contains("weights.safetensors") && e.contains("backbone.") && e.contains("shape"), "{e}");
     std::fs::remove_dir_all(dir).unwrap();
+}
+
+/// Per-column mean and biased variance of a `[B, F]` matrix.
+fn column_stats(x: &[Vec<f32>]) -> Vec<(f64, f64)> {
+    let n = x.len() as f64;
+    (0..x[0].len())
+        .map(|j| {
+            let m = x.iter().map(|r| r[j] as f64).sum::<f64>() / n;
+            (m, x.iter().map(|r| (r[j] as f64 - m).powi(2)).sum::<f64>() / n)
+        })
+        .collect()
+}
+
+#[test]
+fn feature_norm_standardises_with_batch_statistics_and_then_running_ones() {
+    for kernels in [hyperpose_model::Kernels::Fused, hyperpose_model::Kernels::Candle] {
+        let plain_cfg = ModelConfig { kernels, ..small(HeadConfig::Hyper { hidden: 16 }, EmbeddingConfig::default()) };
+        let normed_cfg = ModelConfig { feature_norm: true, ..plain_cfg.clone() };
+        // The same seed: the norm is created last and draws nothing, so the trunks agree.
+        let plain = Model::new(&plain_cfg, &Device::Cpu, 4).unwrap();
+        let normed = Model::new(&normed_cfg, &Device::Cpu, 4).unwrap();
+        assert_eq!(
+            plain.params().trainable_count(),
+            normed.params().trainable_count(),
+            "no trainable parameters added"
+        );
+        let x = images(6, 32, 2);
+        let f: Vec<Vec<f32>> = plain.features_t(&x, true).unwrap().to_vec2().unwrap();
+        let g: Vec<Vec<f32>> = normed.features_t(&x, true).unwrap().to_vec2().unwrap();
+        let stats = column_stats(&f);
+        for (i, (fr, gr)) in f.iter().zip(&g).enumerate() {
+            for (j, (&a, &b)) in fr.iter().zip(gr).enumerate() {
+                let (m, v) = stats[j];
+                let want = (a as f64 - m) / (v + 1e-5).sqrt();
+                assert!((b as f64 - want).abs() < 1e-3 * (1.0 + want.abs()), "{kernels:?} [{i},{j}]: {b} vs {want}");
+            }
+        }
+        // Training mode updated the running statistics with momentum 0.1 and the unbiased
+        // variance; evaluation mode then uses them.
+        let read = |name: &str| -> Vec<f32> { normed.params().get(name).unwrap().var.as_tensor().to_vec1().unwrap() };
+        let (rm, rv) = (read(&format!("{FEATURE_NORM}.running_mean")), read(&format!("{FEATURE_NORM}.running_var")));
+        for (j, &(m, v)) in stats.iter().enumerate() {
+            assert!((rm[j] as f64 - 0.1 * m).abs() < 1e-5 * (1.0 + m.abs()), "{kernels:?} running mean {j}");
+            let want = 0.9 + 0.1 * v * 6.0 / 5.0;
+            assert!((rv[j] as f64 - want).abs() < 1e-4 * want, "{kernels:?} running var {j}: {} vs {want}", rv[j]);
+        }
+        let fe: Vec<Vec<f32>> = plain.features(&x).unwrap().to_vec2().unwrap();
+        let ge: Vec<Vec<f32>> = normed.features(&x).unwrap().to_vec2().unwrap();
+        for (fr, gr) in fe.iter().zip(&ge) {
+            for (j, (&a, &b)) in fr.iter().zip(gr).enumerate() {
+                let want = (a as f64 - rm[j] as f64) / (rv[j] as f64 + 1e-5).sqrt();
+                assert!((b as f64 - want).abs() < 1e-4 * (1.0 + want.abs()), "{kernels:?} eval {j}: {b} vs {want}");
+            }
+        }
+        // The statistics travel in the checkpoint, and a checkpoint without them is refused
+        // naming the missing tensor.
+        let dir = tmp(&format!("feature-norm-{kernels:?}"));
+        let path = dir.join("weights.safetensors");
+        normed.save_weights(&path).unwrap();
+        let back = Model::new(&normed_cfg, &Device::Cpu, 9).unwrap();
+        back.load_weights(&path).unwrap();
+        assert_eq!(back.features(&x).unwrap().to_vec2::<f32>().unwrap(), ge);
+        plain.save_weights(&path).unwrap();
+        let e = back.load_weights(&path).unwrap_err().to_string();
+        assert!(e.contains("weights.safetensors") && e.contains(FEATURE_NORM), "{e}");
+        std::fs::remove_dir_all(dir).unwrap();
+    }
 }

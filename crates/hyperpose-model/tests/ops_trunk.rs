@@ -174,30 +174,34 @@ fn batch_norm_matches_candle_in_value_gradient_and_statistics() {
 
 #[test]
 fn batch_norm_gradient_matches_finite_differences_in_f64() {
-    let dims = [3usize, 2, 3, 2];
-    let gr = rand_t(&dims, 7, DType::F64);
-    for relu in [false, true] {
-        let f = |a: &[Tensor]| {
-            let (y, _) = bn::batch_norm_train(&a[0], &a[1], &a[2], Some(&a[3]), relu, EPS).unwrap();
-            y.mul(&gr).unwrap().sum_all().unwrap()
-        };
-        let inputs = [
-            rand_t(&dims, 8, DType::F64),
-            rand_t(&[2], 9, DType::F64),
-            rand_t(&[2], 10, DType::F64),
-            rand_t(&dims, 11, DType::F64),
-        ];
-        check_fd(&inputs, &f, "batch norm (train)");
-        let (rm, rv) = (rand_t(&[2], 12, DType::F64), rand_t(&[2], 13, DType::F64).abs().unwrap());
-        let fe = |a: &[Tensor]| {
-            bn::batch_norm_eval(&a[0], &a[1], &a[2], &rm, &rv, Some(&a[3]), relu, EPS)
-                .unwrap()
-                .mul(&gr)
-                .unwrap()
-                .sum_all()
-                .unwrap()
-        };
-        check_fd(&inputs, &fe, "batch norm (eval)");
+    // [5, 3, 1, 1] is the feature norm's shape (`model.feature_norm`): statistics over the
+    // batch alone.
+    for dims in [[3usize, 2, 3, 2], [5, 3, 1, 1]] {
+        let c = dims[1];
+        let gr = rand_t(&dims, 7, DType::F64);
+        for relu in [false, true] {
+            let f = |a: &[Tensor]| {
+                let (y, _) = bn::batch_norm_train(&a[0], &a[1], &a[2], Some(&a[3]), relu, EPS).unwrap();
+                y.mul(&gr).unwrap().sum_all().unwrap()
+            };
+            let inputs = [
+                rand_t(&dims, 8, DType::F64),
+                rand_t(&[c], 9, DType::F64),
+                rand_t(&[c], 10, DType::F64),
+                rand_t(&dims, 11, DType::F64),
+            ];
+            check_fd(&inputs, &f, &format!("batch norm (train) {dims:?}"));
+            let (rm, rv) = (rand_t(&[c], 12, DType::F64), rand_t(&[c], 13, DType::F64).abs().unwrap());
+            let fe = |a: &[Tensor]| {
+                bn::batch_norm_eval(&a[0], &a[1], &a[2], &rm, &rv, Some(&a[3]), relu, EPS)
+                    .unwrap()
+                    .mul(&gr)
+                    .unwrap()
+                    .sum_all()
+                    .unwrap()
+            };
+            check_fd(&inputs, &fe, &format!("batch norm (eval) {dims:?}"));
+        }
     }
 }
 

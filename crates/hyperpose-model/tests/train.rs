@@ -70,9 +70,29 @@ fn weights(t: &Trainer, name: &str) -> Vec<f32> {
 /// of rendered cubes: the loss of the repeated batch falls far below the uniform ln 64.
 #[test]
 fn repeated_batch_of_rendered_cubes_is_learned() {
-    let batch = cube_batch(4);
+    fits_the_repeated_batch(tiny(1000));
+}
+
+/// With the features standardised (`model.feature_norm`) the head starts as near the
+/// uniform loss and still fits the batch; the run folder keeps the running statistics.
+#[test]
+fn feature_norm_fits_the_repeated_batch_and_its_statistics_are_saved() {
     let mut cfg = tiny(1000);
-    cfg.lr = 1e-4;
+    cfg.model.feature_norm = true;
+    fits_the_repeated_batch(cfg);
+    let dir = tmp("feature-norm");
+    let mut cfg = tiny(3);
+    cfg.model.feature_norm = true;
+    train(cfg, &dir, &TrainOptions::default()).unwrap();
+    let (model, _) = Model::load(&dir).unwrap();
+    let name = format!("{}.running_mean", hyperpose_model::FEATURE_NORM);
+    let rm: Vec<f32> = model.params().get(&name).unwrap().var.as_tensor().to_vec1().unwrap();
+    assert!(rm.iter().any(|&m| m != 0.0), "three training steps left the running mean at 0");
+    std::fs::remove_dir_all(dir).unwrap();
+}
+
+fn fits_the_repeated_batch(cfg: TrainConfig) {
+    let batch = cube_batch(4);
     let mut t = Trainer::new(cfg).unwrap();
     let losses: Vec<f64> = (0..12).map(|_| t.train_step(&batch).unwrap()).collect();
     let uniform = 64f64.ln();

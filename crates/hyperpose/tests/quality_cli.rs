@@ -57,6 +57,11 @@ fn smoke_run_writes_both_sections_table_and_plots() {
         assert!(sec["seconds_per_step"].as_f64().unwrap() > 0.0);
         assert!(sec["minutes"].as_f64().unwrap() > 0.0);
         assert!(sec["stopped_at_budget"].is_boolean());
+        // A run that was not cut by the budget did every step of its last schedule.
+        let scheduled = sec["scheduled_steps"].as_u64().unwrap();
+        if sec["stopped_at_budget"] == false {
+            assert_eq!(scheduled, steps, "{head}: {steps} steps of {scheduled} scheduled");
+        }
         // The run folder is a complete checkpoint at the step reached.
         let run = out.join(sec["runs"][0].as_str().unwrap());
         let state: serde_json::Value = serde_json::from_slice(&std::fs::read(run.join("state.json")).unwrap()).unwrap();

@@ -126,8 +126,8 @@ pub fn run(args: Args) -> Result<()> {
     .with_context(|| format!("training into {}", args.out.display()))?;
     if summary.stopped_at_budget {
         say(format!(
-            "[2/5] the budget ran out after {} of {} planned iterations (the machine was slower than the probe)",
-            summary.steps, summary.planned
+            "[2/5] the budget ran out after {} of {} scheduled iterations (the machine was slower than the probe)",
+            summary.steps, summary.scheduled
         ));
     }
     let final_loss = summary.losses.iter().rev().take(20).sum::<f64>() / summary.losses.len().clamp(1, 20) as f64;

@@ -484,6 +484,7 @@ struct RunResult {
     dir: PathBuf,
     steps: u64,
     planned: u64,
+    scheduled: u64,
     stopped_at_budget: bool,
     train_seconds: f64,
     probe_seconds_per_step: Option<f64>,
@@ -550,8 +551,8 @@ fn run_one(
     }
     if summary.stopped_at_budget {
         say(format!(
-            "[{label}] the budget ran out after {} of {} planned iterations (slower than the probe)",
-            summary.steps, summary.planned
+            "[{label}] the budget ran out after {} of {} scheduled iterations (slower than the probe)",
+            summary.steps, summary.scheduled
         ));
     }
     say(format!(
@@ -594,6 +595,7 @@ fn run_one(
         dir,
         steps: summary.steps,
         planned: summary.planned,
+        scheduled: summary.scheduled,
         stopped_at_budget: summary.stopped_at_budget,
         train_seconds: summary.seconds,
         probe_seconds_per_step: probe,
@@ -640,6 +642,7 @@ fn section(p: &Protocol, runs: &[&RunResult], out: &Path) -> Result<Value> {
     let seconds: f64 = runs.iter().map(|r| r.train_seconds).sum();
     s.insert("steps".into(), json!(steps));
     s.insert("planned_steps".into(), json!(runs.iter().map(|r| r.planned).sum::<u64>()));
+    s.insert("scheduled_steps".into(), json!(runs.iter().map(|r| r.scheduled).sum::<u64>()));
     s.insert("stopped_at_budget".into(), json!(runs.iter().any(|r| r.stopped_at_budget)));
     s.insert("seconds_per_step".into(), json!(seconds / steps.max(1) as f64));
     let probes: Vec<f64> = runs.iter().filter_map(|r| r.probe_seconds_per_step).collect();
