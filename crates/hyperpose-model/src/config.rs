@@ -30,8 +30,9 @@ pub struct ModelConfig {
     /// running statistics only, no learnable scale or shift, which the hyper-layer's weights
     /// and biases already provide). After the trunk's last ReLU every feature is positive, so
     /// without it every generated weight is a sum of `F` positive terms and one Adam step on
-    /// the hyper-layer moves it about `F` times further than a centred input would
-    /// (docs/results.md, experiment #20). Off by default: checkpoints without it stay loadable.
+    /// the hyper-layer moves it about `F` times further than a centred input would. Off by
+    /// default: on SYMSOL-lite it cost 0.47 of log likelihood at 1000 iterations
+    /// (docs/results.md, experiment #25), and checkpoints without it stay loadable.
     pub feature_norm: bool,
     /// The head.
     pub head: HeadConfig,
