@@ -86,22 +86,27 @@ impl BatchNorm2d {
     fn new(ps: &mut ParamStore, name: &str, c: usize) -> Result<Self> {
         let weight = ps.create(&format!("{name}.weight"), &[c], Init::Const(1.0), true)?;
         let bias = ps.create(&format!("{name}.bias"), &[c], Init::Const(0.0), true)?;
-        ps.create(&format!("{name}.running_mean"), &[c], Init::Const(0.0), false)?;
-        ps.create(&format!("{name}.running_var"), &[c], Init::Const(1.0), false)?;
-        let running_mean = ps.get(&format!("{name}.running_mean")).expect("just created").var.clone();
-        let running_var = ps.get(&format!("{name}.running_var")).expect("just created").var.clone();
-        Ok(BatchNorm2d { weight, bias, running_mean, running_var })
+        Self::with_running_stats(ps, name, weight, bias)
     }
 
     /// A batch norm that only standardises: running statistics under `name`, a constant unit
     /// scale and zero shift (no trainable parameters).
     pub fn standardize(ps: &mut ParamStore, name: &str, c: usize) -> Result<Self> {
-        ps.create(&format!("{name}.running_mean"), &[c], Init::Const(0.0), false)?;
-        ps.create(&format!("{name}.running_var"), &[c], Init::Const(1.0), false)?;
-        let running_mean = ps.get(&format!("{name}.running_mean")).expect("just created").var.clone();
-        let running_var = ps.get(&format!("{name}.running_var")).expect("just created").var.clone();
         let weight = Tensor::ones(c, ps.dtype(), ps.device())?;
         let bias = Tensor::zeros(c, ps.dtype(), ps.device())?;
+        Self::with_running_stats(ps, name, weight, bias)
+    }
+
+    /// Creates `{name}.running_mean` (0) and `{name}.running_var` (1) beside `weight` and `bias`.
+    fn with_running_stats(ps: &mut ParamStore, name: &str, weight: Tensor, bias: Tensor) -> Result<Self> {
+        let c = weight.dim(0)?;
+        let mut stat = |suffix: &str, v: f32| -> Result<Var> {
+            let n = format!("{name}.{suffix}");
+            ps.create(&n, &[c], Init::Const(v), false)?;
+            Ok(ps.get(&n).expect("just created").var.clone())
+        };
+        let running_mean = stat("running_mean", 0.0)?;
+        let running_var = stat("running_var", 1.0)?;
         Ok(BatchNorm2d { weight, bias, running_mean, running_var })
     }
 
