@@ -10,7 +10,7 @@
 use anyhow::{bail, Context, Result};
 use hyperpose_data::symsol::{write_tfds, WriteSpec, TEST_INDEX_OFFSET};
 use hyperpose_data::{render::synthetic_example, Shape};
-use hyperpose_model::budget::{plan, train_within};
+use hyperpose_model::budget::{plan, train_within, BudgetSummary};
 use hyperpose_model::train::TrainOptions;
 use hyperpose_model::{EmbeddingConfig, HeadConfig, PositionalFormConfig, TrainConfig};
 use serde_json::{json, Map, Value};
@@ -482,11 +482,8 @@ struct RunResult {
     head: HeadArg,
     shapes: Vec<Shape>,
     dir: PathBuf,
-    steps: u64,
-    planned: u64,
-    scheduled: u64,
-    stopped_at_budget: bool,
-    train_seconds: f64,
+    /// Steps, plans, time and whether the budget cut the run.
+    budget: BudgetSummary,
     probe_seconds_per_step: Option<f64>,
     eval: Value,
     plots: Vec<super::demo::PlotFile>,
@@ -593,11 +590,7 @@ fn run_one(
         head,
         shapes: shapes.to_vec(),
         dir,
-        steps: summary.steps,
-        planned: summary.planned,
-        scheduled: summary.scheduled,
-        stopped_at_budget: summary.stopped_at_budget,
-        train_seconds: summary.seconds,
+        budget: summary,
         probe_seconds_per_step: probe,
         eval,
         plots,
@@ -624,8 +617,8 @@ fn section(p: &Protocol, runs: &[&RunResult], out: &Path) -> Result<Value> {
             let (ll, spread) = shape_metrics(&r.eval, shape.name())?;
             let mut entry = json!({ "log_likelihood": ll, "spread_deg": spread });
             if p.suite == Suite::Symsol2 {
-                entry["steps"] = json!(r.steps);
-                entry["seconds_per_step"] = json!(r.train_seconds / r.steps.max(1) as f64);
+                entry["steps"] = json!(r.budget.steps);
+                entry["seconds_per_step"] = json!(r.budget.seconds_per_step());
             }
             s.insert(shape.name().to_string(), entry);
             ll_sum += ll;
@@ -638,12 +631,12 @@ fn section(p: &Protocol, runs: &[&RunResult], out: &Path) -> Result<Value> {
         "mean".into(),
         json!({ "log_likelihood": ll_sum / n.max(1) as f64, "spread_deg": spread_sum / n.max(1) as f64 }),
     );
-    let steps: u64 = runs.iter().map(|r| r.steps).sum();
-    let seconds: f64 = runs.iter().map(|r| r.train_seconds).sum();
+    let steps: u64 = runs.iter().map(|r| r.budget.steps).sum();
+    let seconds: f64 = runs.iter().map(|r| r.budget.seconds).sum();
     s.insert("steps".into(), json!(steps));
-    s.insert("planned_steps".into(), json!(runs.iter().map(|r| r.planned).sum::<u64>()));
-    s.insert("scheduled_steps".into(), json!(runs.iter().map(|r| r.scheduled).sum::<u64>()));
-    s.insert("stopped_at_budget".into(), json!(runs.iter().any(|r| r.stopped_at_budget)));
+    s.insert("planned_steps".into(), json!(runs.iter().map(|r| r.budget.planned).sum::<u64>()));
+    s.insert("scheduled_steps".into(), json!(runs.iter().map(|r| r.budget.scheduled).sum::<u64>()));
+    s.insert("stopped_at_budget".into(), json!(runs.iter().any(|r| r.budget.stopped_at_budget)));
     s.insert("seconds_per_step".into(), json!(seconds / steps.max(1) as f64));
     let probes: Vec<f64> = runs.iter().filter_map(|r| r.probe_seconds_per_step).collect();
     if !probes.is_empty() {
