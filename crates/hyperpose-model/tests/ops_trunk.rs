@@ -51,23 +51,72 @@ const CONV_CASES: &[ConvCase] = &[
     (1, 2, 4, 5, 3, 3, 1, 0),
 ];
 
+const LAYOUTS: [conv::ConvLayout; 3] = [conv::ConvLayout::Auto, conv::ConvLayout::Batched, conv::ConvLayout::PerImage];
+
+/// The fused convolution in `layout` against candle's, in value and in both gradients.
+fn check_conv_against_candle(case: ConvCase, seed: u64, layout: conv::ConvLayout) {
+    let (b, cin, h, w, cout, k, s, p) = case;
+    let x = Var::from_tensor(&rand_t(&[b, cin, h, w], 10 + seed, DType::F32)).unwrap();
+    let wt = Var::from_tensor(&rand_t(&[cout, cin, k, k], 20 + seed, DType::F32)).unwrap();
+    let want = x.as_tensor().conv2d(wt.as_tensor(), p, s, 1, 1).unwrap();
+    let got = conv::conv2d_with(x.as_tensor(), wt.as_tensor(), s, p, layout).unwrap();
+    let e = rel_err(&got, &want);
+    assert!(e < 1e-5, "case {case:?} {layout:?}: forward error {e}");
+    let r = rand_t(want.dims(), 30 + seed, DType::F32);
+    let gw = (want * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    let gg = (got * &r).unwrap().sum_all().unwrap().backward().unwrap();
+    for (name, v) in [("input", &x), ("weight", &wt)] {
+        let e = rel_err(gg.get(v.as_tensor()).unwrap(), gw.get(v.as_tensor()).unwrap());
+        assert!(e < 1e-5, "case {case:?} {layout:?}: {name} gradient error {e}");
+    }
+}
+
 #[test]
 fn conv_matches_candle_in_value_and_gradient() {
-    for (i, &(b, cin, h, w, cout, k, s, p)) in CONV_CASES.iter().enumerate() {
-        let x = Var::from_tensor(&rand_t(&[b, cin, h, w], 10 + i as u64, DType::F32)).unwrap();
-        let wt = Var::from_tensor(&rand_t(&[cout, cin, k, k], 20 + i as u64, DType::F32)).unwrap();
-        let want = x.as_tensor().conv2d(wt.as_tensor(), p, s, 1, 1).unwrap();
-        let got = conv::conv2d(x.as_tensor(), wt.as_tensor(), s, p).unwrap();
-        let e = rel_err(&got, &want);
-        assert!(e < 1e-5, "case {i}: forward error {e}");
-        let r = rand_t(want.dims(), 30 + i as u64, DType::F32);
-        let gw = (want * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        let gg = (got * &r).unwrap().sum_all().unwrap().backward().unwrap();
-        for (name, v) in [("input", &x), ("weight", &wt)] {
-            let e = rel_err(gg.get(v.as_tensor()).unwrap(), gw.get(v.as_tensor()).unwrap());
-            assert!(e < 1e-5, "case {i}: {name} gradient error {e}");
+    for (i, &case) in CONV_CASES.iter().enumerate() {
+        for layout in LAYOUTS {
+            check_conv_against_candle(case, i as u64, layout);
         }
     }
+}
+
+#[test]
+fn conv_goes_image_by_image_from_64_output_pixels_and_agrees_with_the_batched_gemm() {
+    // 8×8 outputs (64 pixels): Auto takes the per-image path; 7×8 stays batched.
+    for (i, &case) in
+        [(3, 4, 8, 8, 6, 3, 1, 1), (3, 4, 7, 8, 6, 3, 1, 1), (5, 6, 16, 16, 4, 1, 2, 0)].iter().enumerate()
+    {
+        for layout in LAYOUTS {
+            check_conv_against_candle(case, 40 + i as u64, layout);
+        }
+    }
+    // 18 images: groups of 2, each summing two images' weight gradients.
+    check_conv_against_candle((18, 2, 4, 4, 3, 3, 1, 1), 45, conv::ConvLayout::PerImage);
+    // Column matrices above the kept limit (147 × 2·128² values) are recomputed per image in
+    // the backward pass.
+    check_conv_against_candle((2, 3, 128, 128, 2, 7, 1, 3), 50, conv::ConvLayout::PerImage);
+}
+
+#[test]
+fn per_image_conv_gradients_do_not_depend_on_the_thread_count() {
+    // 20 images: 10 groups of 2, each summing its weight gradient in order.
+    let x = Var::from_tensor(&rand_t(&[20, 3, 9, 9], 61, DType::F32)).unwrap();
+    let wt = Var::from_tensor(&rand_t(&[5, 3, 3, 3], 62, DType::F32)).unwrap();
+    let r = rand_t(&[20, 5, 9, 9], 63, DType::F32);
+    let grads = |threads: usize| {
+        let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
+        pool.install(|| {
+            let y = conv::conv2d_with(x.as_tensor(), wt.as_tensor(), 1, 1, conv::ConvLayout::PerImage).unwrap();
+            let g = y.mul(&r).unwrap().sum_all().unwrap().backward().unwrap();
+            let bits = |t: &Tensor| {
+                t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>()
+            };
+            (bits(&y), bits(g.get(wt.as_tensor()).unwrap()), bits(g.get(x.as_tensor()).unwrap()))
+        })
+    };
+    let one = grads(1);
+    assert!(one.1.iter().any(|&b| b != 0), "the weight gradient is zero");
+    assert_eq!(one, grads(3));
 }
 
 #[test]
@@ -111,9 +160,13 @@ fn check_fd(inputs: &[Tensor], f: &dyn Fn(&[Tensor]) -> Tensor, what: &str) {
 fn conv_gradient_matches_finite_differences_in_f64() {
     for &(b, cin, h, w, cout, k, s, p) in &[(2, 2, 5, 4, 3, 3, 2, 1), (1, 3, 4, 4, 2, 1, 1, 0)] {
         let r = rand_t(&[b, cout, (h + 2 * p - k) / s + 1, (w + 2 * p - k) / s + 1], 5, DType::F64);
-        let f = |a: &[Tensor]| conv::conv2d(&a[0], &a[1], s, p).unwrap().mul(&r).unwrap().sum_all().unwrap();
         let inputs = [rand_t(&[b, cin, h, w], 3, DType::F64), rand_t(&[cout, cin, k, k], 4, DType::F64)];
-        check_fd(&inputs, &f, "conv2d");
+        for layout in LAYOUTS {
+            let f = |a: &[Tensor]| {
+                conv::conv2d_with(&a[0], &a[1], s, p, layout).unwrap().mul(&r).unwrap().sum_all().unwrap()
+            };
+            check_fd(&inputs, &f, &format!("conv2d {layout:?}"));
+        }
     }
 }
 

@@ -1,18 +1,26 @@
 //! 2-D convolution (NCHW input, OIHW weight, square kernel, no bias, no dilation or groups)
-//! by im2col + `gemm`, with a hand-written backward pass.
+//! by im2col + `gemm`, with a hand-written backward pass, in one of two layouts
+//! ([`ConvLayout`]).
 //!
-//! The batch is folded into the gemm's N dimension: the column matrix is
-//! `[Cin·K·K, B·Ho·Wo]`, so that layer4 of a ResNet at 64² input (2×2 outputs per image) is
-//! still one well-shaped gemm, and the weight gradient `grad·colᵀ` is summed over the batch by
-//! the gemm itself (no per-thread partial gradients to reduce). The price is one transpose of
-//! the output (forward) and of the output gradient (backward) between `[B, Cout, P]` and
-//! `[Cout, B·P]`, which is memory-bound and small next to the gemms. The gemms run on rayon's
-//! threads; im2col and col2im are parallel over rows and image planes.
+//! **Per image**, for layers with many output pixels per image (the stem and the first two
+//! stages of a ResNet at 64² input): each image's column matrix `[Cin·K·K, Ho·Wo]` is built
+//! and multiplied by one single-threaded gemm while it is in L2, images in parallel. An
+//! image's `[Cout, Ho·Wo]` output is already its NCHW slice, so nothing is transposed. The
+//! weight gradient is summed per fixed group of images and then over the groups in order, so
+//! the result does not depend on the thread count. Measured on the 2-core machine (gemm 0.19,
+//! AVX-512), the batched layout ran these layers' weight gradients, a reduction over 16 384
+//! columns for a `[32 × 147]` result, at 7–10 GFLOP/s; per image they run at 25–60.
 //!
-//! The backward pass recomputes the column matrix from the input instead of keeping it
-//! (it costs one pass over memory; keeping it would hold ~10 MB per convolution for a
-//! whole step) and computes only the gradients whose argument is tracked
-//! ([`Tensor::track_op`]): the stem's image input gets none.
+//! **Batched**, for the small late layers: the batch is folded into the gemm's N dimension,
+//! so the column matrix is `[Cin·K·K, B·Ho·Wo]` and layer4 (2×2 outputs per image) is still
+//! one well-shaped gemm, and the weight gradient `grad·colᵀ` is summed over the batch by the
+//! gemm itself. The price is one transpose of the output (forward) and of the output gradient
+//! (backward) between `[B, Cout, P]` and `[Cout, B·P]`. The gemms run on rayon's threads;
+//! im2col and col2im are parallel over rows and image planes.
+//!
+//! Both keep the forward pass's column matrices for the backward pass when they are small
+//! (16 MB in f32) and otherwise recompute them, and compute only the gradients whose
+//! argument is tracked ([`Tensor::track_op`]): the stem's image input gets none.
 
 use candle_core::{CpuStorage, CustomOp2, DType, Device, Error, Layout, Result, Shape, Storage, Tensor, WithDType};
 use std::mem::MaybeUninit;
@@ -21,7 +29,7 @@ use std::sync::Mutex;
 use candle_core::backend::BackendStorage;
 use rayon::prelude::*;
 
-use crate::ops::profile;
+use crate::ops::{mlp, profile};
 
 /// The elements of a contiguous tensor stored in `s` with layout `l`.
 pub(crate) fn cpu_slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [T]> {
@@ -195,38 +203,103 @@ impl Geom {
     }
 }
 
-/// The column matrix `[Cin·K·K, B·Ho·Wo]` of `x [B, Cin, H, W]`.
+/// Writes one output row (`Wo` values) of a column-matrix row with kernel column `kx`, whose
+/// in-image output columns are `lo..hi` ([`Geom::ox_range`]), from the input row `src`
+/// (`None` where the kernel row falls in the padding).
+#[inline]
+fn im2col_out_row<T: WithDType>(
+    src: Option<&[T]>,
+    g: &Geom,
+    kx: usize,
+    (lo, hi): (usize, usize),
+    dst: &mut [MaybeUninit<T>],
+) {
+    let z = MaybeUninit::new(zero::<T>());
+    let Some(src) = src.filter(|_| hi > lo) else {
+        dst.fill(z);
+        return;
+    };
+    dst[..lo].fill(z);
+    dst[hi..].fill(z);
+    if g.s == 1 {
+        let off = lo + kx - g.p;
+        for (d, &v) in dst[lo..hi].iter_mut().zip(&src[off..off + hi - lo]) {
+            d.write(v);
+        }
+    } else {
+        for ox in lo..hi {
+            dst[ox].write(src[ox * g.s + kx - g.p]);
+        }
+    }
+}
+
+/// Writes one image's segment of row `r` of the column matrix (`Ho·Wo` values) into `dst`,
+/// reading the input plane `plane [H, W]` of the row's channel.
+fn im2col_segment<T: WithDType>(plane: &[T], g: &Geom, r: usize, dst: &mut [MaybeUninit<T>]) {
+    let kk = g.k * g.k;
+    let (ky, kx) = ((r % kk) / g.k, r % g.k);
+    let range = g.ox_range(kx);
+    for (oy, dst) in dst.chunks_exact_mut(g.wo).enumerate() {
+        let src = g.iy(oy, ky).map(|iy| &plane[iy * g.w..][..g.w]);
+        im2col_out_row(src, g, kx, range, dst);
+    }
+}
+
+/// The column matrix `[Cin·K·K, B·Ho·Wo]` of `x [B, Cin, H, W]`. The images go innermost,
+/// so that a row's kernel offsets and each output row's input row are worked out once for
+/// the whole batch: with 2×2-pixel images (layer4 at 64² input) that bookkeeping is most of
+/// the work.
 fn im2col<T: WithDType>(x: &[T], g: &Geom) -> Vec<T> {
     let _p = profile::scope("conv.im2col");
-    let (cols, pix, kk) = (g.cols(), g.pix(), g.k * g.k);
+    let (cols, pix, kk, hw) = (g.cols(), g.pix(), g.k * g.k, g.h * g.w);
     build_par(g.rows() * cols, cols, |r, row| {
         let (ci, ky, kx) = (r / kk, (r % kk) / g.k, r % g.k);
-        let (lo, hi) = g.ox_range(kx);
-        let z = MaybeUninit::new(zero::<T>());
-        for b in 0..g.b {
-            let plane = &x[(b * g.cin + ci) * g.h * g.w..][..g.h * g.w];
+        let range = g.ox_range(kx);
+        for oy in 0..g.ho {
+            let iy = g.iy(oy, ky);
+            for b in 0..g.b {
+                let src = iy.map(|iy| &x[(b * g.cin + ci) * hw + iy * g.w..][..g.w]);
+                im2col_out_row(src, g, kx, range, &mut row[b * pix + oy * g.wo..][..g.wo]);
+            }
+        }
+    })
+}
+
+/// One image's column matrix `[Cin·K·K, Ho·Wo]` of `x [Cin, H, W]`, written into `col`.
+fn im2col_image<T: WithDType>(x: &[T], g: &Geom, col: &mut [MaybeUninit<T>]) {
+    let (pix, kk, hw) = (g.pix(), g.k * g.k, g.h * g.w);
+    for (r, dst) in col.chunks_exact_mut(pix).enumerate() {
+        im2col_segment(&x[(r / kk) * hw..][..hw], g, r, dst);
+    }
+}
+
+/// Adds to the input-gradient plane `plane [H, W]` of channel `ci` the column-matrix
+/// gradient rows that read it; `row(r)` is one image's segment (`Ho·Wo` values) of row `r`.
+fn col2im_plane<'a, T: WithDType>(plane: &mut [T], g: &Geom, ci: usize, row: impl Fn(usize) -> &'a [T]) {
+    for ky in 0..g.k {
+        for kx in 0..g.k {
+            let row = row((ci * g.k + ky) * g.k + kx);
+            let (lo, hi) = g.ox_range(kx);
+            if hi == lo {
+                continue;
+            }
             for oy in 0..g.ho {
-                let dst = &mut row[b * pix + oy * g.wo..][..g.wo];
-                let Some(iy) = g.iy(oy, ky).filter(|_| hi > lo) else {
-                    dst.fill(z);
-                    continue;
-                };
-                let src = &plane[iy * g.w..][..g.w];
-                dst[..lo].fill(z);
-                dst[hi..].fill(z);
+                let Some(iy) = g.iy(oy, ky) else { continue };
+                let dst = &mut plane[iy * g.w..][..g.w];
+                let src = &row[oy * g.wo..][..g.wo];
                 if g.s == 1 {
                     let off = lo + kx - g.p;
-                    for (d, &v) in dst[lo..hi].iter_mut().zip(&src[off..off + hi - lo]) {
-                        d.write(v);
+                    for (d, &v) in dst[off..off + hi - lo].iter_mut().zip(&src[lo..hi]) {
+                        *d += v;
                     }
                 } else {
                     for ox in lo..hi {
-                        dst[ox].write(src[ox * g.s + kx - g.p]);
+                        dst[ox * g.s + kx - g.p] += src[ox];
                     }
                 }
             }
         }
-    })
+    }
 }
 
 /// `dx [B, Cin, H, W]` from the column-matrix gradient `dcol [Cin·K·K, B·Ho·Wo]` (the adjoint
@@ -237,31 +310,7 @@ fn col2im<T: WithDType>(dcol: &[T], g: &Geom) -> Vec<T> {
     let mut dx = vec![zero::<T>(); g.b * g.cin * hw];
     dx.par_chunks_mut(hw).enumerate().for_each(|(i, plane)| {
         let (b, ci) = (i / g.cin, i % g.cin);
-        for ky in 0..g.k {
-            for kx in 0..g.k {
-                let r = (ci * g.k + ky) * g.k + kx;
-                let row = &dcol[r * cols + b * pix..][..pix];
-                let (lo, hi) = g.ox_range(kx);
-                for oy in 0..g.ho {
-                    let Some(iy) = g.iy(oy, ky) else { continue };
-                    let dst = &mut plane[iy * g.w..][..g.w];
-                    let src = &row[oy * g.wo..][..g.wo];
-                    if hi == lo {
-                        continue;
-                    }
-                    if g.s == 1 {
-                        let off = lo + kx - g.p;
-                        for (d, &v) in dst[off..off + hi - lo].iter_mut().zip(&src[lo..hi]) {
-                            *d += v;
-                        }
-                    } else {
-                        for ox in lo..hi {
-                            dst[ox * g.s + kx - g.p] += src[ox];
-                        }
-                    }
-                }
-            }
-        }
+        col2im_plane(plane, g, ci, |r| &dcol[r * cols + b * pix..][..pix]);
     });
     dx
 }
@@ -301,10 +350,214 @@ fn forward<T: WithDType>(x: &[T], w: &[T], g: &Geom) -> (Vec<T>, Option<Vec<T>>)
     (y, owned.filter(|c| c.len() <= KEEP_COL_MAX))
 }
 
+/// How [`conv2d_with`] arranges a convolution's gemms.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
+pub enum ConvLayout {
+    /// [`ConvLayout::PerImage`] where an image has at least [`PER_IMAGE_MIN_PIXELS`] output
+    /// pixels and the batch holds two images or more, [`ConvLayout::Batched`] otherwise. The
+    /// choice depends on the shapes alone, never on the thread count, so that a run gives the
+    /// same numbers on any machine.
+    #[default]
+    Auto,
+    /// One gemm per pass over the whole batch's column matrix, threaded inside the gemm.
+    Batched,
+    /// One single-threaded gemm per image, images in parallel.
+    PerImage,
+}
+
+/// Output pixels per image from which [`ConvLayout::Auto`] goes image by image: at 64² input
+/// that is the stem and the first two stages of a ResNet, whose batched gemms have a small
+/// `Cout` and a long `B·Ho·Wo` and run at a quarter of the per-image speed (the weight
+/// gradient's reduction over 16 384 columns at 7–10 GFLOP/s against 25–60).
+pub const PER_IMAGE_MIN_PIXELS: usize = 64;
+
+/// At most this many partial weight gradients (one per group of images) are summed.
+const MAX_PARTIALS: usize = 16;
+
+impl ConvLayout {
+    fn per_image(self, g: &Geom) -> bool {
+        match self {
+            ConvLayout::Auto => g.b >= 2 && g.pix() >= PER_IMAGE_MIN_PIXELS,
+            ConvLayout::Batched => false,
+            ConvLayout::PerImage => true,
+        }
+    }
+}
+
+/// A scratch buffer for one image's column matrix.
+fn col_buffer<T: WithDType>(g: &Geom) -> Vec<MaybeUninit<T>> {
+    if g.is_pointwise() {
+        Vec::new()
+    } else {
+        vec![MaybeUninit::uninit(); g.rows() * g.pix()]
+    }
+}
+
+/// Image `xb [Cin, H, W]`'s column matrix: `xb` itself for a pointwise convolution, else
+/// written into `col`.
+fn image_columns<'a, T: WithDType>(xb: &'a [T], g: &Geom, col: &'a mut [MaybeUninit<T>]) -> *const T {
+    if g.is_pointwise() {
+        return xb.as_ptr();
+    }
+    im2col_image(xb, g, col);
+    col.as_ptr() as *const T
+}
+
+/// The output `[B, Cout, Ho, Wo]`, image by image: each image's `[Cout, Ho·Wo]` block is
+/// already its NCHW slice, so no transpose follows, and its column matrix is still in L2 when
+/// the gemm reads it. The column matrices (`[B, Cin·K·K, Ho·Wo]`) are returned to be kept
+/// for the backward pass when they are small enough ([`KEEP_COL_MAX`]).
+fn forward_per_image<T: WithDType>(x: &[T], w: &[T], g: &Geom) -> (Vec<T>, Option<Vec<T>>) {
+    let _p = profile::scope("conv.fwd");
+    let (rows, pix, img) = (g.rows(), g.pix(), g.cin * g.h * g.w);
+    let n = g.b * g.cout * pix;
+    let image = |b: usize, yb: &mut [MaybeUninit<T>], col: &mut [MaybeUninit<T>]| {
+        let colp = image_columns(&x[b * img..][..img], g, col);
+        // SAFETY: w is [cout × rows], the columns [rows × pix] and yb [cout × pix], all
+        // row-major; the gemm overwrites all of yb.
+        unsafe {
+            mlp::gemm_strided(
+                g.cout,
+                pix,
+                rows,
+                yb.as_mut_ptr() as *mut T,
+                pix as isize,
+                w.as_ptr(),
+                rows as isize,
+                1,
+                colp,
+                pix as isize,
+                1,
+                false,
+                T::from_f64(1.0),
+            )
+        };
+    };
+    let mut y = Vec::with_capacity(n);
+    let blocks = y.spare_capacity_mut()[..n].par_chunks_mut(g.cout * pix).enumerate();
+    let kept = if !g.is_pointwise() && rows * g.cols() <= KEEP_COL_MAX {
+        let mut kept = Vec::with_capacity(rows * g.cols());
+        let cols = kept.spare_capacity_mut()[..rows * g.cols()].par_chunks_mut(rows * pix);
+        blocks.zip(cols).for_each(|((b, yb), col)| image(b, yb, col));
+        // SAFETY: every image's column matrix was written by `image_columns`.
+        unsafe { kept.set_len(rows * g.cols()) };
+        Some(kept)
+    } else {
+        blocks.for_each_init(|| col_buffer::<T>(g), |col, (b, yb)| image(b, yb, col));
+        None
+    };
+    // SAFETY: every image's block was written by its gemm, and the blocks cover 0..n.
+    unsafe { y.set_len(n) };
+    (y, kept)
+}
+
+/// (∂w, ∂x) image by image, each as asked for, reading the column matrices `kept` by the
+/// forward pass or else recomputing each image's. Images go in fixed groups; each group sums
+/// its images' weight gradients in order and the groups' sums are added in order, so the
+/// result does not depend on the thread count.
+fn backward_per_image<T: WithDType>(
+    x: &[T],
+    kept: Option<&[T]>,
+    w: &[T],
+    grad: &[T],
+    g: &Geom,
+    want_dw: bool,
+    want_dx: bool,
+) -> (Option<Vec<T>>, Option<Vec<T>>) {
+    let _p = profile::scope("conv.bwd_per_image");
+    let (rows, pix, img_in, img_out) = (g.rows(), g.pix(), g.cin * g.h * g.w, g.cout * g.pix());
+    let one = T::from_f64(1.0);
+    let per = g.b.div_ceil(MAX_PARTIALS);
+    let groups = g.b.div_ceil(per);
+    let mut dx = if want_dx { vec![zero::<T>(); g.b * img_in] } else { Vec::new() };
+    let slots: Vec<Option<&mut [T]>> =
+        if want_dx { dx.chunks_mut(per * img_in).map(Some).collect() } else { (0..groups).map(|_| None).collect() };
+    let partials: Vec<Vec<T>> = slots
+        .into_par_iter()
+        .enumerate()
+        .map_init(
+            || (col_buffer::<T>(g), vec![zero::<T>(); if want_dx { rows * pix } else { 0 }]),
+            |(col, dcol), (grp, mut dxg)| {
+                let mut dw = vec![zero::<T>(); if want_dw { g.cout * rows } else { 0 }];
+                for (i, b) in (grp * per..((grp + 1) * per).min(g.b)).enumerate() {
+                    let gb = &grad[b * img_out..][..img_out];
+                    if want_dw {
+                        let colp = match kept {
+                            Some(k) => k[b * rows * pix..].as_ptr(),
+                            None => image_columns(&x[b * img_in..][..img_in], g, col),
+                        };
+                        // ∂w [cout × rows] (+)= grad_b [cout × pix] · colᵀ [pix × rows].
+                        // SAFETY: the columns are [rows × pix] row-major, read transposed.
+                        unsafe {
+                            mlp::gemm_strided(
+                                g.cout,
+                                rows,
+                                pix,
+                                dw.as_mut_ptr(),
+                                rows as isize,
+                                gb.as_ptr(),
+                                pix as isize,
+                                1,
+                                colp,
+                                1,
+                                pix as isize,
+                                i > 0,
+                                one,
+                            )
+                        };
+                    }
+                    if let Some(dxg) = dxg.as_deref_mut() {
+                        let dxb = &mut dxg[i * img_in..][..img_in];
+                        // ∂col [rows × pix] = wᵀ [rows × cout] · grad_b [cout × pix].
+                        // SAFETY: w is [cout × rows] read transposed; dst holds rows × pix.
+                        let dcol_into = |dst: &mut [T]| unsafe {
+                            mlp::gemm_strided(
+                                rows,
+                                pix,
+                                g.cout,
+                                dst.as_mut_ptr(),
+                                pix as isize,
+                                w.as_ptr(),
+                                1,
+                                rows as isize,
+                                gb.as_ptr(),
+                                pix as isize,
+                                1,
+                                false,
+                                one,
+                            )
+                        };
+                        if g.is_pointwise() {
+                            // The pointwise column gradient is the input gradient itself.
+                            dcol_into(dxb);
+                        } else {
+                            dcol_into(dcol);
+                            for (ci, plane) in dxb.chunks_exact_mut(g.h * g.w).enumerate() {
+                                col2im_plane(plane, g, ci, |r| &dcol[r * pix..][..pix]);
+                            }
+                        }
+                    }
+                }
+                dw
+            },
+        )
+        .collect();
+    let dw = want_dw.then(|| {
+        let mut it = partials.into_iter();
+        let mut dw = it.next().unwrap_or_default();
+        for p in it {
+            dw.iter_mut().zip(&p).for_each(|(a, &v)| *a += v);
+        }
+        dw
+    });
+    (dw, want_dx.then_some(dx))
+}
+
 /// The convolution as a candle op: `x [B, Cin, H, W]` ⊛ `w [Cout, Cin, K, K]`.
 struct Conv2dOp {
     stride: usize,
     padding: usize,
+    layout: ConvLayout,
     /// The forward pass's column matrix, taken by the (first) backward pass.
     col: Mutex<Option<CpuStorage>>,
 }
@@ -316,6 +569,21 @@ impl Conv2dOp {
 
     fn bwd_t<T: WithDType>(&self, x: &Tensor, w: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let g = self.geom(x, w)?;
+        if self.layout.per_image(&g) {
+            let (want_dw, want_dx) = (w.track_op(), x.track_op());
+            let kept = self.col.lock().unwrap_or_else(|e| e.into_inner()).take();
+            let kept = kept.map(T::cpu_storage_data).transpose()?;
+            let (dw, dx) = with_slice::<T, _>(x, "conv2d backward", |xs| {
+                with_slice::<T, _>(w, "conv2d backward", |ws| {
+                    with_slice::<T, _>(grad, "conv2d backward", |gr| {
+                        Ok(backward_per_image(xs, kept.as_deref(), ws, gr, &g, want_dw, want_dx))
+                    })
+                })
+            })?;
+            let dx = dx.map(|v| from_vec(v, x.dims())).transpose()?;
+            let dw = dw.map(|v| from_vec(v, w.dims())).transpose()?;
+            return Ok((dx, dw));
+        }
         let (rows, cols) = (g.rows(), g.cols());
         let gt = with_slice::<T, _>(grad, "conv2d backward", |gr| {
             Ok(if g.b == 1 { gr.to_vec() } else { transpose_bc(gr, g.b, g.cout, g.pix(), false) })
@@ -373,12 +641,14 @@ impl CustomOp2 for Conv2dOp {
         let shape = Shape::from((g.b, g.cout, g.ho, g.wo));
         match (s1, s2) {
             (CpuStorage::F32(_), CpuStorage::F32(_)) => {
-                let (y, col) = forward(cpu_slice::<f32>(s1, l1, "conv2d")?, cpu_slice::<f32>(s2, l2, "conv2d")?, &g);
+                let (x, w) = (cpu_slice::<f32>(s1, l1, "conv2d")?, cpu_slice::<f32>(s2, l2, "conv2d")?);
+                let (y, col) = if self.layout.per_image(&g) { forward_per_image(x, w, &g) } else { forward(x, w, &g) };
                 *self.col.lock().unwrap_or_else(|e| e.into_inner()) = col.map(CpuStorage::F32);
                 Ok((CpuStorage::F32(y), shape))
             }
             (CpuStorage::F64(_), CpuStorage::F64(_)) => {
-                let (y, col) = forward(cpu_slice::<f64>(s1, l1, "conv2d")?, cpu_slice::<f64>(s2, l2, "conv2d")?, &g);
+                let (x, w) = (cpu_slice::<f64>(s1, l1, "conv2d")?, cpu_slice::<f64>(s2, l2, "conv2d")?);
+                let (y, col) = if self.layout.per_image(&g) { forward_per_image(x, w, &g) } else { forward(x, w, &g) };
                 *self.col.lock().unwrap_or_else(|e| e.into_inner()) = col.map(CpuStorage::F64);
                 Ok((CpuStorage::F64(y), shape))
             }
@@ -403,6 +673,12 @@ impl CustomOp2 for Conv2dOp {
 /// `Tensor::conv2d`), with `stride` and symmetric zero `padding`; f32 or f64 on the CPU.
 /// Non-contiguous arguments are made contiguous first.
 pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<Tensor> {
+    conv2d_with(x, w, stride, padding, ConvLayout::Auto)
+}
+
+/// [`conv2d`] with its gemms arranged as `layout` says: the layouts agree to rounding, and
+/// differ in speed (`hyperpose bench train-step --profile` shows the convolutions' share).
+pub fn conv2d_with(x: &Tensor, w: &Tensor, stride: usize, padding: usize, layout: ConvLayout) -> Result<Tensor> {
     Geom::new(x.dims(), w.dims(), stride, padding)?;
-    x.contiguous()?.apply_op2(&w.contiguous()?, Conv2dOp { stride, padding, col: Mutex::new(None) })
+    x.contiguous()?.apply_op2(&w.contiguous()?, Conv2dOp { stride, padding, layout, col: Mutex::new(None) })
 }
