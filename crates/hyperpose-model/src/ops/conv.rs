@@ -476,7 +476,12 @@ fn backward_per_image<T: WithDType>(
         .into_par_iter()
         .enumerate()
         .map_init(
-            || (col_buffer::<T>(g), vec![zero::<T>(); if want_dx { rows * pix } else { 0 }]),
+            // Only what is used: no column buffer where the forward's columns were kept, no
+            // column-gradient buffer where the gemm writes the input gradient itself.
+            || {
+                let col = if kept.is_none() { col_buffer::<T>(g) } else { Vec::new() };
+                (col, vec![zero::<T>(); if want_dx && !g.is_pointwise() { rows * pix } else { 0 }])
+            },
             |(col, dcol), (grp, mut dxg)| {
                 let mut dw = vec![zero::<T>(); if want_dw { g.cout * rows } else { 0 }];
                 for (i, b) in (grp * per..((grp + 1) * per).min(g.b)).enumerate() {
