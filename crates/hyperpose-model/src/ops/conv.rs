@@ -572,12 +572,17 @@ impl Conv2dOp {
         Geom::new(x.dims(), w.dims(), self.stride, self.padding)
     }
 
+    /// The column matrices the forward pass kept, if any (taken: a second backward recomputes).
+    fn take_kept<T: WithDType>(&self) -> Result<Option<Vec<T>>> {
+        let kept = self.col.lock().unwrap_or_else(|e| e.into_inner()).take();
+        kept.map(T::cpu_storage_data).transpose()
+    }
+
     fn bwd_t<T: WithDType>(&self, x: &Tensor, w: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let g = self.geom(x, w)?;
         if self.layout.per_image(&g) {
             let (want_dw, want_dx) = (w.track_op(), x.track_op());
-            let kept = self.col.lock().unwrap_or_else(|e| e.into_inner()).take();
-            let kept = kept.map(T::cpu_storage_data).transpose()?;
+            let kept = self.take_kept::<T>()?;
             let (dw, dx) = with_slice::<T, _>(x, "conv2d backward", |xs| {
                 with_slice::<T, _>(w, "conv2d backward", |ws| {
                     with_slice::<T, _>(grad, "conv2d backward", |gr| {
@@ -595,8 +600,7 @@ impl Conv2dOp {
         })?;
         let dw = if w.track_op() {
             let _p = profile::scope("conv.bwd_weight");
-            let kept = self.col.lock().unwrap_or_else(|e| e.into_inner()).take();
-            let kept = kept.map(T::cpu_storage_data).transpose()?;
+            let kept = self.take_kept::<T>()?;
             let dw = with_slice::<T, _>(x, "conv2d backward", |xs| {
                 let owned = match kept {
                     Some(c) => Some(c),
