@@ -33,13 +33,21 @@ fn bench(c: &mut Criterion) {
             shuffle_buffer: 1,
             workers: 0,
             start_batch: 0,
+            label_repeats: Vec::new(),
         };
         let mut loader = Loader::new(source(), config).expect("loader");
         g.throughput(Throughput::Elements(batch as u64));
         g.bench_function(name, |b| b.iter(|| loader.next().expect("endless").expect("batch")));
     }
-    let config =
-        LoaderConfig { batch_size: 16, image_size: 64, seed: 0, shuffle_buffer: 1, workers: 0, start_batch: 0 };
+    let config = LoaderConfig {
+        batch_size: 16,
+        image_size: 64,
+        seed: 0,
+        shuffle_buffer: 1,
+        workers: 0,
+        start_batch: 0,
+        label_repeats: Vec::new(),
+    };
     let mut loader =
         Loader::new(DataSource::Synthetic { shapes: Shape::ALL.to_vec(), seed: 0 }, config).expect("loader");
     g.throughput(Throughput::Elements(16));

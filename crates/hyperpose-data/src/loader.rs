@@ -93,11 +93,25 @@ pub struct LoaderConfig {
     pub workers: usize,
     /// First batch to yield (to resume a run).
     pub start_batch: u64,
+    /// How many times each example of label `ℓ` (a [`Shape::label`] or a Pascal3D+ class
+    /// index) appears in an epoch: `label_repeats[ℓ]`, 1 past the end of the list; empty: every
+    /// example once. Oversampling a class this way keeps the epoch a permutation (every
+    /// repeat is visited once per epoch) and keeps resuming O(1). 0 is refused: leave a
+    /// shape or class out of the selection instead.
+    pub label_repeats: Vec<u32>,
 }
 
 impl Default for LoaderConfig {
     fn default() -> Self {
-        LoaderConfig { batch_size: 16, image_size: 224, seed: 0, shuffle_buffer: 1, workers: 0, start_batch: 0 }
+        LoaderConfig {
+            batch_size: 16,
+            image_size: 224,
+            seed: 0,
+            shuffle_buffer: 1,
+            workers: 0,
+            start_batch: 0,
+            label_repeats: Vec::new(),
+        }
     }
 }
 
@@ -108,6 +122,44 @@ type Item = (RgbImage, [f32; 9], u8);
 trait Index: Send + Sync {
     fn len(&self) -> usize;
     fn load(&self, i: usize, size: u32) -> Result<Item, DataError>;
+    /// The label of entry `i`, known from the index alone (no image is read).
+    fn label(&self, i: usize) -> u8;
+}
+
+/// An index whose entries of some labels appear several times (see
+/// [`LoaderConfig::label_repeats`]).
+struct Repeated {
+    inner: Arc<dyn Index>,
+    /// Entry → entry of `inner`, repeats adjacent (the epoch's permutation mixes them).
+    map: Vec<u32>,
+}
+
+impl Repeated {
+    /// `inner` itself when every repeat is 1, so that an unweighted run reads exactly the
+    /// stream it always read.
+    fn wrap(inner: Arc<dyn Index>, repeats: &[u32]) -> Arc<dyn Index> {
+        if repeats.iter().all(|&r| r == 1) {
+            return inner;
+        }
+        let times = |label: u8| repeats.get(usize::from(label)).copied().unwrap_or(1);
+        let map =
+            (0..inner.len()).flat_map(|i| std::iter::repeat_n(i as u32, times(inner.label(i)) as usize)).collect();
+        Arc::new(Repeated { inner, map })
+    }
+}
+
+impl Index for Repeated {
+    fn len(&self) -> usize {
+        self.map.len()
+    }
+
+    fn load(&self, i: usize, size: u32) -> Result<Item, DataError> {
+        self.inner.load(self.map[i] as usize, size)
+    }
+
+    fn label(&self, i: usize) -> u8 {
+        self.inner.label(self.map[i] as usize)
+    }
 }
 
 fn resize(img: RgbImage, size: u32) -> RgbImage {
@@ -121,15 +173,15 @@ fn resize(img: RgbImage, size: u32) -> RgbImage {
 /// TFDS shards: records found by offset.
 struct TfdsIndex {
     shards: Vec<(PathBuf, File)>,
-    /// (shard, byte offset, record index).
-    items: Vec<(u32, u64, u64)>,
+    /// (shard, byte offset, record index, shape label).
+    items: Vec<(u32, u64, u64, u8)>,
 }
 
 impl TfdsIndex {
     fn build(path: &Path, split: Split, shapes: &[Shape]) -> Result<TfdsIndex, DataError> {
         let dir = symsol::TfdsDir::open(path)?;
         let shards = dir.shards(split)?;
-        let per_shard: Vec<Vec<(u32, u64, u64)>> = shards
+        let per_shard: Vec<Vec<(u32, u64, u64, u8)>> = shards
             .par_iter()
             .enumerate()
             .map(|(s, shard)| {
@@ -142,8 +194,9 @@ impl TfdsIndex {
                     let at = Location::record(&shard.path, index);
                     let ex = crate::example::TfExample::decode(&record)
                         .map_err(|e| DataError::format(at.clone(), e.to_string()))?;
-                    if shapes.contains(&symsol::record_label(&ex, &at)?) {
-                        items.push((s as u32, offset, index));
+                    let shape = symsol::record_label(&ex, &at)?;
+                    if shapes.contains(&shape) {
+                        items.push((s as u32, offset, index, shape.label()));
                     }
                 }
                 if let Some(expected) = shard.expected_len {
@@ -171,12 +224,16 @@ impl Index for TfdsIndex {
     }
 
     fn load(&self, i: usize, size: u32) -> Result<Item, DataError> {
-        let (s, offset, index) = self.items[i];
+        let (s, offset, index, _) = self.items[i];
         let (path, file) = &self.shards[s as usize];
         let bytes = tfrecord::read_record_at(file, path, offset, index)?;
         let raw = symsol::parse_record(&bytes, Location::record(path, index))?;
         let (img, rot) = raw.decode_for_training()?;
         Ok((resize(img, size), so3_grid::to_row_major_f32(&rot), raw.shape.label()))
+    }
+
+    fn label(&self, i: usize) -> u8 {
+        self.items[i].3
     }
 }
 
@@ -264,6 +321,10 @@ impl Index for RawIndex {
         let rot = check_rotation(rotation, &at)?;
         Ok((resize(img, size), so3_grid::to_row_major_f32(&rot), shape.label()))
     }
+
+    fn label(&self, i: usize) -> u8 {
+        self.items[i].2.label()
+    }
 }
 
 fn read_exact_at(file: &File, buf: &mut [u8], offset: u64) -> std::io::Result<()> {
@@ -295,6 +356,10 @@ impl Index for PascalIndex {
         let label = pascal3d::class_label(&a.class).expect("classes are validated");
         Ok((pascal3d::load_crop(a, size)?, so3_grid::to_row_major_f32(&a.rotation), label))
     }
+
+    fn label(&self, i: usize) -> u8 {
+        pascal3d::class_label(&self.items[i].class).expect("classes are validated")
+    }
 }
 
 /// RenderForCNN images (already cropped to the object: resized whole).
@@ -311,6 +376,10 @@ impl Index for SyntheticIndex {
         let s = &self.items[i];
         let label = pascal3d::class_label(&s.class).expect("classes are validated");
         Ok((resize(pascal3d::load_image(&s.path)?, size), so3_grid::to_row_major_f32(&s.rotation), label))
+    }
+
+    fn label(&self, i: usize) -> u8 {
+        pascal3d::class_label(&self.items[i].class).expect("classes are validated")
     }
 }
 
@@ -388,12 +457,22 @@ fn build_plan(source: &DataSource, config: &LoaderConfig) -> Result<Plan, DataEr
             Ok(())
         }
     };
+    if let Some(label) = config.label_repeats.iter().position(|&r| r == 0) {
+        return Err(DataError::Config(format!(
+            "label_repeats[{label}] is 0: leave the shape or class out of the selection instead"
+        )));
+    }
+    let repeated = |index: Arc<dyn Index>| Repeated::wrap(index, &config.label_repeats);
     Ok(match source {
         DataSource::Synthetic { shapes, seed } => {
             if shapes.is_empty() {
                 return Err(DataError::Config("synthetic source has no shapes".into()));
             }
-            Plan::Synthetic { shapes: shapes.clone(), seed: seed ^ config.seed.rotate_left(32) }
+            // Rendering cycles through the shapes, so a shape repeated r times in the cycle
+            // is drawn r times as often.
+            let times = |s: &Shape| config.label_repeats.get(usize::from(s.label())).copied().unwrap_or(1);
+            let cycle = shapes.iter().flat_map(|s| std::iter::repeat_n(*s, times(s) as usize)).collect();
+            Plan::Synthetic { shapes: cycle, seed: seed ^ config.seed.rotate_left(32) }
         }
         DataSource::Symsol { path, split, shapes } => {
             if shapes.is_empty() {
@@ -405,25 +484,27 @@ fn build_plan(source: &DataSource, config: &LoaderConfig) -> Result<Plan, DataEr
                 Arc::new(RawIndex::build(path, *split, shapes)?)
             };
             nonempty(index.len(), &path.display().to_string())?;
+            let index = repeated(index);
             let stream = stream(index.len(), 0);
             Plan::Indexed { index, stream }
         }
         DataSource::Pascal3d { path, split, classes, synthetic, real_fraction } => {
             let real = PascalIndex { items: pascal3d::annotations(path, *split, classes)? };
             nonempty(real.len(), &path.display().to_string())?;
+            let real = repeated(Arc::new(real));
             let real_stream = stream(real.len(), 0);
             match synthetic {
-                None => Plan::Indexed { index: Arc::new(real), stream: real_stream },
+                None => Plan::Indexed { index: real, stream: real_stream },
                 Some(dir) => {
                     if !(0.0..=1.0).contains(real_fraction) {
                         return Err(DataError::Config(format!("real_fraction {real_fraction} is not in [0, 1]")));
                     }
-                    let synth = SyntheticIndex { items: pascal3d::synthetic_images(dir, classes)? };
+                    let synth = repeated(Arc::new(SyntheticIndex { items: pascal3d::synthetic_images(dir, classes)? }));
                     let synth_stream = stream(synth.len(), 0x5EED_5EED);
                     Plan::Mixed {
-                        real: Arc::new(real),
+                        real,
                         real_stream,
-                        synth: Arc::new(synth),
+                        synth,
                         synth_stream,
                         real_fraction: f64::from(*real_fraction),
                         seed: config.seed,

@@ -9,7 +9,15 @@ use hyperpose_data::symsol::{self, WriteSpec};
 use hyperpose_data::{open_examples, Batch, DataError, DataSource, Loader, LoaderConfig, Shape, Split};
 
 fn config(batch_size: usize, image_size: usize, seed: u64) -> LoaderConfig {
-    LoaderConfig { batch_size, image_size, seed, shuffle_buffer: 1, workers: 2, start_batch: 0 }
+    LoaderConfig {
+        batch_size,
+        image_size,
+        seed,
+        shuffle_buffer: 1,
+        workers: 2,
+        start_batch: 0,
+        label_repeats: Vec::new(),
+    }
 }
 
 fn take(source: DataSource, config: LoaderConfig, n: usize) -> Vec<Batch> {
@@ -71,6 +79,54 @@ fn each_epoch_visits_every_example_once() {
     assert_eq!(count(e1).len(), 12);
     assert_eq!(count(e1), count(e2));
     assert_ne!(e1, e2, "each epoch has a fresh order");
+}
+
+#[test]
+fn label_repeats_visit_a_shapes_examples_that_many_times_per_epoch() {
+    let dir = tempfile::tempdir().unwrap();
+    tfds(dir.path(), &[Shape::Tet, Shape::Icosa, Shape::Cone], 4); // 12 examples
+    let src = || symsol_source(dir.path(), &Shape::ALL);
+    let mut repeats = vec![1; usize::from(Shape::Icosa.label()) + 1];
+    repeats[usize::from(Shape::Icosa.label())] = 3;
+    let weighted = LoaderConfig { label_repeats: repeats.clone(), ..config(4, 12, 9) };
+    let loader = Loader::new(src(), weighted.clone()).unwrap();
+    assert_eq!(loader.epoch_len(), Some(4 + 3 * 4 + 4));
+    let batches: Vec<Batch> = loader.take(10).collect::<Result<_, _>>().unwrap(); // two epochs of 20
+    let all: Vec<(u8, [u32; 9])> = batches.iter().flat_map(keys).collect();
+    let (e1, e2) = all.split_at(20);
+    let count = |xs: &[(u8, [u32; 9])]| {
+        xs.iter().fold(BTreeMap::new(), |mut m, k| {
+            *m.entry(*k).or_insert(0) += 1;
+            m
+        })
+    };
+    let c1 = count(e1);
+    assert_eq!(c1.len(), 12, "every example is still visited");
+    for (&(label, _), &n) in &c1 {
+        assert_eq!(n, if label == Shape::Icosa.label() { 3 } else { 1 }, "label {label}");
+    }
+    assert_eq!(c1, count(e2));
+    // Resuming stays exact with repeats.
+    let resumed = take(src(), LoaderConfig { start_batch: 7, ..weighted.clone() }, 3);
+    assert_eq!(resumed, batches[7..10]);
+    // All repeats 1 is the unweighted stream itself, batch for batch.
+    let ones = LoaderConfig { label_repeats: vec![1; 8], ..config(4, 12, 9) };
+    assert_eq!(take(src(), ones, 6), take(src(), config(4, 12, 9), 6));
+    // A repeat of 0 is refused with the label named.
+    repeats[usize::from(Shape::Tet.label())] = 0;
+    let err = Loader::new(src(), LoaderConfig { label_repeats: repeats, ..config(4, 12, 9) }).err().unwrap();
+    assert!(err.to_string().contains(&format!("label_repeats[{}] is 0", Shape::Tet.label())), "{err}");
+}
+
+#[test]
+fn label_repeats_lengthen_the_synthetic_shape_cycle() {
+    let mut repeats = vec![1; 8];
+    repeats[usize::from(Shape::Cube.label())] = 2;
+    let src = DataSource::Synthetic { shapes: vec![Shape::Tet, Shape::Cube, Shape::Cone], seed: 3 };
+    let b = &take(src, LoaderConfig { label_repeats: repeats, ..config(8, 32, 0) }, 1)[0];
+    let names: Vec<u8> = b.labels.clone();
+    let (t, c, k) = (Shape::Tet.label(), Shape::Cube.label(), Shape::Cone.label());
+    assert_eq!(names, vec![t, c, c, k, t, c, c, k]);
 }
 
 #[test]

@@ -366,7 +366,15 @@ fn loader_crops_and_mixes_synthetic_images() {
             .save(synth.join(format!("car/x{i}_a{}_e5_t1_d2.png", i * 10)))
             .unwrap();
     }
-    let config = LoaderConfig { batch_size: 8, image_size: 16, seed: 4, shuffle_buffer: 1, workers: 2, start_batch: 0 };
+    let config = LoaderConfig {
+        batch_size: 8,
+        image_size: 16,
+        seed: 4,
+        shuffle_buffer: 1,
+        workers: 2,
+        start_batch: 0,
+        label_repeats: Vec::new(),
+    };
     let source = |synthetic, real_fraction| DataSource::Pascal3d {
         path: dir.path().into(),
         split: Split::Train,

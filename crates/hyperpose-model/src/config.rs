@@ -3,6 +3,7 @@
 //! Every field has a default, so a configuration file names only what it changes; unknown
 //! keys are errors (a typo must not silently fall back to a default).
 
+use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
 use serde::{Deserialize, Serialize};
@@ -176,6 +177,13 @@ pub struct TrainConfig {
     /// hyper-layer weight by about `lr`, moves a generated weight by up to `F · lr`
     /// (docs/results.md, experiments #14 and #16).
     pub head_lr_scale: f64,
+    /// SYMSOL shapes drawn more often than the others: each training example of a shape
+    /// named here appears this many times per epoch (TOML: `[shape_repeats]` with
+    /// `icosa = 2`); unnamed shapes appear once. Why a knob: in one model for five solids the
+    /// icosahedron learns last, while the cone and cylinder are near their ceiling
+    /// (docs/results.md, experiment #30). Empty (the default, as in the paper): uniform.
+    #[serde(skip_serializing_if = "BTreeMap::is_empty")]
+    pub shape_repeats: BTreeMap<String, u32>,
 }
 
 /// Kind of dataset at [`TrainConfig::data`].
@@ -217,6 +225,7 @@ impl Default for TrainConfig {
             eval_grid_level: 3,
             grad_clip: None,
             head_lr_scale: 1.0,
+            shape_repeats: BTreeMap::new(),
         }
     }
 }
@@ -289,6 +298,17 @@ impl TrainConfig {
         for s in &self.shapes {
             if hyperpose_data::Shape::from_name(s).is_none() {
                 return bad(format!("unknown SYMSOL shape `{s}` (tet, cube, icosa, cone, cyl, tetX, cylO, sphereX)"));
+            }
+        }
+        if !self.shape_repeats.is_empty() && self.data_format != DataFormat::Symsol {
+            return bad("shape_repeats applies to SYMSOL data only".into());
+        }
+        for (s, &r) in &self.shape_repeats {
+            if hyperpose_data::Shape::from_name(s).is_none() {
+                return bad(format!("shape_repeats: unknown SYMSOL shape `{s}`"));
+            }
+            if r == 0 {
+                return bad(format!("shape_repeats.{s} must be at least 1 (leave the shape out of `shapes` instead)"));
             }
         }
         if !(0.0..=1.0).contains(&self.real_fraction) {
@@ -376,6 +396,22 @@ mod tests {
             let e = TrainConfig::from_toml(&format!("head_lr_scale = {bad}\n"), p).unwrap_err().to_string();
             assert!(e.contains("bad.toml") && e.contains("head_lr_scale must be a positive number"), "{bad}: {e}");
         }
+    }
+
+    #[test]
+    fn shape_repeats_parse_validate_and_round_trip() {
+        let p = Path::new("w.toml");
+        let cfg = TrainConfig::from_toml("[shape_repeats]\nicosa = 2\ntet = 1\n", p).unwrap();
+        assert_eq!(cfg.shape_repeats, BTreeMap::from([("icosa".to_string(), 2), ("tet".to_string(), 1)]));
+        assert_eq!(TrainConfig::from_toml(&cfg.to_toml(), p).unwrap(), cfg);
+        // Unweighted configs write no table, so their saved config.toml is unchanged.
+        assert!(!TrainConfig::default().to_toml().contains("shape_repeats"));
+        let e = TrainConfig::from_toml("[shape_repeats]\nicosahedron = 2\n", p).unwrap_err().to_string();
+        assert!(e.contains("w.toml") && e.contains("unknown SYMSOL shape `icosahedron`"), "{e}");
+        let e = TrainConfig::from_toml("[shape_repeats]\ncube = 0\n", p).unwrap_err().to_string();
+        assert!(e.contains("shape_repeats.cube must be at least 1"), "{e}");
+        let e = TrainConfig::from_toml("data_format = \"pascal3d\"\n[shape_repeats]\ncube = 2\n", p).unwrap_err();
+        assert!(e.to_string().contains("SYMSOL data only"), "{e}");
     }
 
     #[test]

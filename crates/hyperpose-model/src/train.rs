@@ -174,6 +174,19 @@ fn data_source(cfg: &TrainConfig) -> Result<DataSource> {
     })
 }
 
+/// [`TrainConfig::shape_repeats`] as the loader's per-label list (validated names).
+fn label_repeats(cfg: &TrainConfig) -> Vec<u32> {
+    let mut repeats = Vec::new();
+    for (name, &r) in &cfg.shape_repeats {
+        let label = usize::from(Shape::from_name(name).expect("validated shape name").label());
+        if repeats.len() <= label {
+            repeats.resize(label + 1, 1);
+        }
+        repeats[label] = r;
+    }
+    repeats
+}
+
 fn open_loader(cfg: &TrainConfig, start_batch: u64) -> Result<Loader> {
     let source = data_source(cfg)?;
     Loader::new(
@@ -185,6 +198,7 @@ fn open_loader(cfg: &TrainConfig, start_batch: u64) -> Result<Loader> {
             shuffle_buffer: cfg.shuffle_buffer,
             workers: cfg.workers,
             start_batch,
+            label_repeats: label_repeats(cfg),
         },
     )
     .map_err(|e| ModelError::Data(e.to_string()))
@@ -609,4 +623,22 @@ pub fn reopen_run(lock: &RunLock) -> Result<Trainer> {
 /// Where a run folder's files are.
 pub fn run_files(run_dir: &Path) -> [PathBuf; 5] {
     [CONFIG_FILE, METRICS_FILE, WEIGHTS_FILE, OPTIMIZER_FILE, STATE_FILE].map(|f| run_dir.join(f))
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn shape_repeats_become_the_loaders_per_label_list() {
+        assert!(label_repeats(&TrainConfig::default()).is_empty());
+        let cfg = TrainConfig {
+            shape_repeats: [("icosa".to_string(), 3), ("tet".to_string(), 2)].into(),
+            ..TrainConfig::default()
+        };
+        let mut want = vec![1; usize::from(Shape::Icosa.label()) + 1];
+        want[usize::from(Shape::Icosa.label())] = 3;
+        want[usize::from(Shape::Tet.label())] = 2;
+        assert_eq!(label_repeats(&cfg), want);
+    }
 }

@@ -87,7 +87,15 @@ fn config_in(kernels: Kernels, precision: Precision, iterations: usize) -> Train
 fn batches(n: usize) -> Vec<Batch> {
     let loader = Loader::new(
         DataSource::Synthetic { shapes: vec![Shape::Cube], seed: 5 },
-        LoaderConfig { batch_size: 4, image_size: 32, seed: 5, shuffle_buffer: 0, workers: 1, start_batch: 0 },
+        LoaderConfig {
+            batch_size: 4,
+            image_size: 32,
+            seed: 5,
+            shuffle_buffer: 0,
+            workers: 1,
+            start_batch: 0,
+            label_repeats: Vec::new(),
+        },
     )
     .unwrap();
     loader.take(n).map(|b| b.unwrap()).collect()

@@ -53,7 +53,15 @@ fn train_writes_a_complete_loadable_run_folder() {
 fn cube_batch(batch_size: usize) -> hyperpose_data::Batch {
     Loader::new(
         DataSource::Synthetic { shapes: vec![Shape::Cube], seed: 1 },
-        LoaderConfig { batch_size, image_size: 32, seed: 1, shuffle_buffer: 0, workers: 1, start_batch: 0 },
+        LoaderConfig {
+            batch_size,
+            image_size: 32,
+            seed: 1,
+            shuffle_buffer: 0,
+            workers: 1,
+            start_batch: 0,
+            label_repeats: Vec::new(),
+        },
     )
     .unwrap()
     .next()
