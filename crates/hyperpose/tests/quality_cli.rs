@@ -70,6 +70,14 @@ fn smoke_run_writes_both_sections_table_and_plots() {
     assert_eq!(v["hyper"]["head"]["kind"], "hyper");
     assert_eq!(v["ipdf"]["head"]["kind"], "ipdf");
     assert_eq!(v["ipdf"]["head"]["layers"], 4);
+    // Each section carries the whole training configuration of its run.
+    for head in ["hyper", "ipdf"] {
+        let cfg = &v[head]["train_config"];
+        assert_eq!(cfg["model"]["head"], v[head]["head"], "{head}: {cfg}");
+        assert_eq!(cfg["queries"], v["protocol"]["queries"], "{head}: {cfg}");
+        assert_eq!(cfg["batch_size"], v["protocol"]["batch_size"], "{head}: {cfg}");
+        assert_eq!(cfg["head_lr_scale"], 1.0, "{head}: {cfg}");
+    }
     for key in ["machine", "date", "command"] {
         assert!(!v[key].as_str().unwrap_or("").is_empty(), "no {key} in {v}");
     }

@@ -487,8 +487,8 @@ struct RunResult {
     probe_seconds_per_step: Option<f64>,
     eval: Value,
     plots: Vec<super::demo::PlotFile>,
-    embedding: EmbeddingConfig,
-    head_config: HeadConfig,
+    /// The run's whole training configuration, recorded in the JSON.
+    config: TrainConfig,
 }
 
 /// Trains, evaluates and plots one model.
@@ -594,8 +594,7 @@ fn run_one(
         probe_seconds_per_step: probe,
         eval,
         plots,
-        embedding: cfg.model.embedding,
-        head_config: cfg.model.head,
+        config: cfg,
     })
 }
 
@@ -645,8 +644,11 @@ fn section(p: &Protocol, runs: &[&RunResult], out: &Path) -> Result<Value> {
     s.insert("minutes".into(), json!(seconds / 60.0 / runs.len().max(1) as f64));
     s.insert("budget_minutes".into(), json!(p.budget_seconds / 60.0));
     if let Some(r) = runs.first() {
-        s.insert("head".into(), serde_json::to_value(&r.head_config)?);
-        s.insert("embedding".into(), serde_json::to_value(&r.embedding)?);
+        s.insert("head".into(), serde_json::to_value(&r.config.model.head)?);
+        s.insert("embedding".into(), serde_json::to_value(&r.config.model.embedding)?);
+        // Everything a rerun needs (rates, widths, repeats) even when --config named a file
+        // that is gone; SYMSOL II's runs differ only in shape and length from the first.
+        s.insert("train_config".into(), serde_json::to_value(&r.config)?);
     }
     let rel = |d: &Path| d.strip_prefix(out).unwrap_or(d).display().to_string();
     s.insert("runs".into(), json!(runs.iter().map(|r| rel(&r.dir)).collect::<Vec<_>>()));
