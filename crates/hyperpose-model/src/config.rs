@@ -180,8 +180,10 @@ pub struct TrainConfig {
     /// SYMSOL shapes drawn more often than the others: each training example of a shape
     /// named here appears this many times per epoch (TOML: `[shape_repeats]` with
     /// `icosa = 2`); unnamed shapes appear once. Why a knob: in one model for five solids the
-    /// icosahedron learns last, while the cone and cylinder are near their ceiling
-    /// (docs/results.md, experiment #30). Empty (the default, as in the paper): uniform.
+    /// icosahedron learns last. On SYMSOL I-lite, drawing it 2× or 3× as often gained it
+    /// 0.65–0.96 of log likelihood. The other four shapes lost about as much in total, so
+    /// the average was level or worse (docs/results.md, #30–#32). Empty (the default, as in
+    /// the paper): uniform.
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub shape_repeats: BTreeMap<String, u32>,
 }
