@@ -96,8 +96,8 @@ pub struct LoaderConfig {
     /// How many times each example of label `ℓ` (a [`Shape::label`] or a Pascal3D+ class
     /// index) appears in an epoch: `label_repeats[ℓ]`, 1 past the end of the list; empty: every
     /// example once. Oversampling a class this way keeps the epoch a permutation (every
-    /// repeat is visited once per epoch) and keeps resuming O(1). 0 is refused: leave a
-    /// shape or class out of the selection instead.
+    /// repeat is visited once per epoch) and keeps resuming O(1). 0 is refused (leave a
+    /// shape or class out of the selection instead), and so is more than [`MAX_LABEL_REPEAT`].
     pub label_repeats: Vec<u32>,
 }
 
@@ -125,6 +125,10 @@ trait Index: Send + Sync {
     /// The label of entry `i`, known from the index alone (no image is read).
     fn label(&self, i: usize) -> u8;
 }
+
+/// The largest [`LoaderConfig::label_repeats`] entry: every repeat is an index entry, so a
+/// typo such as 1e9 must be an error, not an exhausted memory.
+pub const MAX_LABEL_REPEAT: u32 = 1000;
 
 /// An index whose entries of some labels appear several times (see
 /// [`LoaderConfig::label_repeats`]).
@@ -460,6 +464,12 @@ fn build_plan(source: &DataSource, config: &LoaderConfig) -> Result<Plan, DataEr
     if let Some(label) = config.label_repeats.iter().position(|&r| r == 0) {
         return Err(DataError::Config(format!(
             "label_repeats[{label}] is 0: leave the shape or class out of the selection instead"
+        )));
+    }
+    if let Some(label) = config.label_repeats.iter().position(|&r| r > MAX_LABEL_REPEAT) {
+        return Err(DataError::Config(format!(
+            "label_repeats[{label}] is {}, above the limit of {MAX_LABEL_REPEAT} (the index holds every repeat)",
+            config.label_repeats[label]
         )));
     }
     let repeated = |index: Arc<dyn Index>| Repeated::wrap(index, &config.label_repeats);

@@ -112,7 +112,11 @@ fn label_repeats_visit_a_shapes_examples_that_many_times_per_epoch() {
     // All repeats 1 is the unweighted stream itself, batch for batch.
     let ones = LoaderConfig { label_repeats: vec![1; 8], ..config(4, 12, 9) };
     assert_eq!(take(src(), ones, 6), take(src(), config(4, 12, 9), 6));
-    // A repeat of 0 is refused with the label named.
+    // A repeat above the limit, or of 0, is refused with the label named.
+    repeats[usize::from(Shape::Icosa.label())] = hyperpose_data::loader::MAX_LABEL_REPEAT + 1;
+    let err = Loader::new(src(), LoaderConfig { label_repeats: repeats.clone(), ..config(4, 12, 9) }).err().unwrap();
+    assert!(err.to_string().contains(&format!("label_repeats[{}] is 1001", Shape::Icosa.label())), "{err}");
+    repeats[usize::from(Shape::Icosa.label())] = 3;
     repeats[usize::from(Shape::Tet.label())] = 0;
     let err = Loader::new(src(), LoaderConfig { label_repeats: repeats, ..config(4, 12, 9) }).err().unwrap();
     assert!(err.to_string().contains(&format!("label_repeats[{}] is 0", Shape::Tet.label())), "{err}");

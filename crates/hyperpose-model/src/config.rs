@@ -312,6 +312,12 @@ impl TrainConfig {
             if r == 0 {
                 return bad(format!("shape_repeats.{s} must be at least 1 (leave the shape out of `shapes` instead)"));
             }
+            if r > hyperpose_data::loader::MAX_LABEL_REPEAT {
+                return bad(format!(
+                    "shape_repeats.{s} is {r}, above the limit of {}",
+                    hyperpose_data::loader::MAX_LABEL_REPEAT
+                ));
+            }
         }
         if !(0.0..=1.0).contains(&self.real_fraction) {
             return bad(format!("real_fraction must be in [0, 1], got {}", self.real_fraction));
@@ -412,6 +418,8 @@ mod tests {
         assert!(e.contains("w.toml") && e.contains("unknown SYMSOL shape `icosahedron`"), "{e}");
         let e = TrainConfig::from_toml("[shape_repeats]\ncube = 0\n", p).unwrap_err().to_string();
         assert!(e.contains("shape_repeats.cube must be at least 1"), "{e}");
+        let e = TrainConfig::from_toml("[shape_repeats]\ncube = 1001\n", p).unwrap_err().to_string();
+        assert!(e.contains("shape_repeats.cube is 1001, above the limit of 1000"), "{e}");
         let e = TrainConfig::from_toml("data_format = \"pascal3d\"\n[shape_repeats]\ncube = 2\n", p).unwrap_err();
         assert!(e.to_string().contains("SYMSOL data only"), "{e}");
     }
