@@ -145,11 +145,16 @@ impl Repeated {
         if repeats.iter().all(|&r| r == 1) {
             return inner;
         }
-        let times = |label: u8| repeats.get(usize::from(label)).copied().unwrap_or(1);
-        let map =
-            (0..inner.len()).flat_map(|i| std::iter::repeat_n(i as u32, times(inner.label(i)) as usize)).collect();
+        let map = (0..inner.len())
+            .flat_map(|i| std::iter::repeat_n(i as u32, repeat_of(repeats, inner.label(i)) as usize))
+            .collect();
         Arc::new(Repeated { inner, map })
     }
+}
+
+/// `repeats[label]`, or 1 past the end of the list.
+fn repeat_of(repeats: &[u32], label: u8) -> u32 {
+    repeats.get(usize::from(label)).copied().unwrap_or(1)
 }
 
 impl Index for Repeated {
@@ -480,8 +485,10 @@ fn build_plan(source: &DataSource, config: &LoaderConfig) -> Result<Plan, DataEr
             }
             // Rendering cycles through the shapes, so a shape repeated r times in the cycle
             // is drawn r times as often.
-            let times = |s: &Shape| config.label_repeats.get(usize::from(s.label())).copied().unwrap_or(1);
-            let cycle = shapes.iter().flat_map(|s| std::iter::repeat_n(*s, times(s) as usize)).collect();
+            let cycle = shapes
+                .iter()
+                .flat_map(|&s| std::iter::repeat_n(s, repeat_of(&config.label_repeats, s.label()) as usize))
+                .collect();
             Plan::Synthetic { shapes: cycle, seed: seed ^ config.seed.rotate_left(32) }
         }
         DataSource::Symsol { path, split, shapes } => {
