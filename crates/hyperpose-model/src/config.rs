@@ -186,6 +186,14 @@ pub struct TrainConfig {
     /// the paper): uniform.
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub shape_repeats: BTreeMap<String, u32>,
+    /// The loss normalises as if this many queries had been drawn (at least `queries`):
+    /// the drawn non-ground-truth queries' terms are weighted by `(loss_queries − 1) /
+    /// (queries − 1)` ([`crate::Model::loss_weighted`]). Why a knob: the ground truth's own
+    /// term caps IPDF's loss at a density of `queries/π²`; with few queries a sharp model's
+    /// gradient fades below the density it could reach (docs/results.md, #40–#41). `None`
+    /// (the default, as in the paper): `queries`.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub loss_queries: Option<usize>,
 }
 
 /// Kind of dataset at [`TrainConfig::data`].
@@ -228,6 +236,7 @@ impl Default for TrainConfig {
             grad_clip: None,
             head_lr_scale: 1.0,
             shape_repeats: BTreeMap::new(),
+            loss_queries: None,
         }
     }
 }
@@ -276,6 +285,14 @@ impl TrainConfig {
         }
         if self.queries < 2 {
             return bad(format!("queries must be at least 2, got {}", self.queries));
+        }
+        if let Some(m) = self.loss_queries {
+            if self.query_mode == QueryMode::Grid {
+                return bad("loss_queries applies to query_mode = \"random\" only".into());
+            }
+            if m < self.queries {
+                return bad(format!("loss_queries must be at least queries ({}), got {m}", self.queries));
+            }
         }
         if self.image_size < 32 {
             return bad(format!("image_size must be at least 32 pixels, got {}", self.image_size));
@@ -335,6 +352,15 @@ impl TrainConfig {
             return bad(format!("embedding: {m}"));
         }
         Ok(())
+    }
+
+    /// The weight of each non-ground-truth query's term in the loss's normaliser
+    /// ([`TrainConfig::loss_queries`]): `(loss_queries − 1) / (queries − 1)`, 1 without it.
+    pub fn negative_weight(&self) -> f64 {
+        match self.loss_queries {
+            Some(m) if m != self.queries => (m - 1) as f64 / (self.queries - 1) as f64,
+            _ => 1.0,
+        }
     }
 
     /// Warm-up actually used: the configured one, or 5 % of the run if that is shorter, so
@@ -422,6 +448,25 @@ mod tests {
         assert!(e.contains("shape_repeats.cube is 1001, above the limit of 1000"), "{e}");
         let e = TrainConfig::from_toml("data_format = \"pascal3d\"\n[shape_repeats]\ncube = 2\n", p).unwrap_err();
         assert!(e.to_string().contains("SYMSOL data only"), "{e}");
+    }
+
+    #[test]
+    fn loss_queries_parse_validate_and_weight_the_negatives() {
+        let p = Path::new("l.toml");
+        let cfg =
+            TrainConfig::from_toml("queries = 1024\nloss_queries = 4096\n[shape_repeats]\nicosa = 2\n", p).unwrap();
+        assert_eq!(cfg.loss_queries, Some(4096));
+        assert_eq!(cfg.negative_weight(), 4095.0 / 1023.0);
+        assert_eq!(TrainConfig::from_toml(&cfg.to_toml(), p).unwrap(), cfg);
+        let same = TrainConfig::from_toml("queries = 1024\nloss_queries = 1024\n", p).unwrap();
+        assert_eq!(same.negative_weight(), 1.0);
+        // Configs without it write nothing, so their saved config.toml is unchanged.
+        assert_eq!(TrainConfig::default().negative_weight(), 1.0);
+        assert!(!TrainConfig::default().to_toml().contains("loss_queries"));
+        let e = TrainConfig::from_toml("queries = 1024\nloss_queries = 512\n", p).unwrap_err().to_string();
+        assert!(e.contains("l.toml") && e.contains("loss_queries must be at least queries (1024), got 512"), "{e}");
+        let e = TrainConfig::from_toml("query_mode = \"grid\"\nloss_queries = 8192\n", p).unwrap_err().to_string();
+        assert!(e.contains("random\" only"), "{e}");
     }
 
     #[test]

@@ -160,12 +160,34 @@ impl Model {
     }
 
     /// Training loss: the mean over images of −log softmax of the **last** query of each
-    /// image, which the caller has made the ground truth.
+    /// image, which the caller has made the ground truth (IPDF's loss).
     pub fn loss(&self, images: &Tensor, queries: &[[f32; 9]]) -> Result<Tensor> {
+        self.loss_weighted(images, queries, 1.0)
+    }
+
+    /// [`Model::loss`] with the other queries' terms of the normaliser multiplied by
+    /// `negative_weight`: per image `−f_gt + log(e^{f_gt} + k·Σ_{q≠gt} e^{f_q})`. With `k =
+    /// (M−1)/(N−1)` this is the loss of `M` queries whose extra `M−N` fall where the `N−1`
+    /// drawn ones do. Why: the ground truth's own term caps the loss's density estimate at
+    /// `N/π²`, so once the model is sharp its gradient fades at a density the data would still
+    /// support ([`crate::TrainConfig::loss_queries`]). `k = 1` is [`Model::loss`], bit for bit.
+    pub fn loss_weighted(&self, images: &Tensor, queries: &[[f32; 9]], negative_weight: f64) -> Result<Tensor> {
+        if !(negative_weight.is_finite() && negative_weight > 0.0) {
+            return Err(ModelError::Invalid(format!("negative_weight must be positive, got {negative_weight}")));
+        }
         let f = crate::ops::profile::time("phase.trunk_forward", || self.features_t(images, true))?;
         let logits = self.logits(&f, queries)?;
         let _g = crate::ops::profile::scope("phase.loss");
         let q = logits.dim(1)?;
+        let logits = if negative_weight == 1.0 {
+            logits
+        } else {
+            // Adding ln k to a logit multiplies its term of the normaliser by k.
+            let mut shift = vec![negative_weight.ln() as f32; q];
+            shift[q - 1] = 0.0;
+            let shift = Tensor::from_vec(shift, (1, q), logits.device())?.to_dtype(logits.dtype())?;
+            logits.broadcast_add(&shift)?
+        };
         let lsm = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
         Ok(lsm.narrow(1, q - 1, 1)?.mean_all()?.neg()?)
     }

@@ -290,7 +290,8 @@ impl Trainer {
             queries
         });
         let images = self.model.images_tensor(&batch.images, batch.batch_size, batch.height, batch.width)?;
-        let loss = profile::time("step.forward", || self.model.loss(&images, &queries))?;
+        let loss =
+            profile::time("step.forward", || self.model.loss_weighted(&images, &queries, self.cfg.negative_weight()))?;
         let value = loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
         let iteration = self.step + 1;
         if !value.is_finite() {

@@ -413,3 +413,56 @@ fn feature_norm_standardises_with_batch_statistics_and_then_running_ones() {
         std::fs::remove_dir_all(dir).unwrap();
     }
 }
+
+/// `loss_weighted` with weight k is the plain loss of a query set in which every drawn
+/// non-ground-truth query appears k times: equal in value and in every parameter's gradient;
+/// k = 1 is the plain loss bit for bit, and the value matches the formula on the logits.
+#[test]
+fn weighted_loss_is_the_loss_of_repeated_negatives() {
+    let cfg = small(HeadConfig::Hyper { hidden: 16 }, EmbeddingConfig::default());
+    let m = Model::new(&cfg, &Device::Cpu, 5).unwrap();
+    let (b, n, k) = (2, 5, 3);
+    let x = images(b, 32, 2);
+    let q: Vec<[f32; 9]> = so3_grid::uniform_rotations(9, b * n).iter().map(so3_grid::to_row_major_f32).collect();
+    let mut repeated = Vec::new();
+    for img in q.chunks(n) {
+        for _ in 0..k {
+            repeated.extend_from_slice(&img[..n - 1]);
+        }
+        repeated.push(img[n - 1]);
+    }
+    let scalar = |t: &Tensor| t.to_scalar::<f32>().unwrap() as f64;
+    let plain = m.loss(&x, &q).unwrap();
+    assert_eq!(scalar(&m.loss_weighted(&x, &q, 1.0).unwrap()), scalar(&plain));
+    let weighted = m.loss_weighted(&x, &q, k as f64).unwrap();
+    let long = m.loss(&x, &repeated).unwrap();
+    assert!((scalar(&weighted) - scalar(&long)).abs() < 1e-5, "{} against {}", scalar(&weighted), scalar(&long));
+    assert!(scalar(&weighted) > scalar(&plain) + 0.5, "more normaliser mass, larger loss");
+    // The formula, from the logits in training mode (batch statistics, as the loss uses).
+    let logits = m.logits(&m.features_t(&x, true).unwrap(), &q).unwrap().to_vec2::<f32>().unwrap();
+    let by_hand: f64 = logits
+        .iter()
+        .map(|l| {
+            let gt = l[n - 1] as f64;
+            let z = gt.exp() + k as f64 * l[..n - 1].iter().map(|&v| (v as f64).exp()).sum::<f64>();
+            z.ln() - gt
+        })
+        .sum::<f64>()
+        / b as f64;
+    assert!((scalar(&weighted) - by_hand).abs() < 1e-4, "{} against {by_hand}", scalar(&weighted));
+    let (gw, gl) = (weighted.backward().unwrap(), long.backward().unwrap());
+    for (name, v) in m.params().trainable() {
+        let a = gw.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        let c = gl.get(v.as_tensor()).unwrap().flatten_all().unwrap().to_vec1::<f32>().unwrap();
+        // The floor: a shift of every logit (the last layer's generated bias) has a zero
+        // gradient, which both losses round to about 1e-7.
+        let scale = c.iter().fold(1e-3f32, |s, v| s.max(v.abs()));
+        for (i, (a, c)) in a.iter().zip(&c).enumerate() {
+            assert!((a - c).abs() <= 1e-3 * scale, "{name}[{i}]: {a} against {c}");
+        }
+    }
+    for bad in [0.0, -1.0, f64::NAN] {
+        let e = m.loss_weighted(&x, &q, bad).unwrap_err().to_string();
+        assert!(e.contains("negative_weight must be positive"), "{e}");
+    }
+}

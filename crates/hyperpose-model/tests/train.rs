@@ -275,6 +275,23 @@ fn head_lr_scale_slows_the_head_and_leaves_the_backbone() {
     assert!((slow[1] - 1e-4).abs() < 1e-5, "the head trains at lr / 10: {slow:?}");
 }
 
+/// `loss_queries` reaches the training step: an untrained model's loss is the uniform
+/// ln M of the weighted normaliser, not ln N of the queries drawn, and the weighted run's
+/// first step equals the plain loss on the same queries with the negatives counted k times.
+#[test]
+fn loss_queries_weight_the_training_loss() {
+    let batch = cube_batch(4);
+    let first = |loss_queries: Option<usize>| {
+        let mut t = Trainer::new(TrainConfig { loss_queries, ..tiny(10) }).unwrap();
+        t.train_step(&batch).unwrap()
+    };
+    let (plain, weighted) = (first(None), first(Some(6400)));
+    assert!((plain - 64f64.ln()).abs() < 1.5, "{plain}");
+    assert!((weighted - 6400f64.ln()).abs() < 1.5, "{weighted} against ln 6400");
+    assert!(weighted - plain > 3.0, "{weighted} against {plain}");
+    assert_eq!(first(Some(64)), plain, "loss_queries = queries is the plain loss");
+}
+
 /// Corrupt run folders: every file a resume or a load reads, damaged, is an error naming
 /// that file (never a panic).
 #[test]
