@@ -190,8 +190,9 @@ pub struct TrainConfig {
     /// the drawn non-ground-truth queries' terms are weighted by `(loss_queries − 1) /
     /// (queries − 1)` ([`crate::Model::loss_weighted`]). Why a knob: the ground truth's own
     /// term caps IPDF's loss at a density of `queries/π²`; with few queries a sharp model's
-    /// gradient fades below the density it could reach (docs/results.md, #40–#41). `None`
-    /// (the default, as in the paper): `queries`.
+    /// gradient fades below the density it could reach (docs/results.md, #40). On
+    /// SYMSOL I-lite, 4096 with 1024 drawn lost 0.32 of log likelihood (#42). `None` (the
+    /// default, as in the paper): `queries`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub loss_queries: Option<usize>,
 }
