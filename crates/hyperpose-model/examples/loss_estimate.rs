@@ -9,7 +9,7 @@
 //! ```
 
 use hyperpose_data::{loader::write_planar, symsol, Shape, Split};
-use hyperpose_model::{train::make_queries, Model};
+use hyperpose_model::{density::logsumexp, train::make_queries, Model};
 use so3_grid::HopfGrid;
 use std::error::Error;
 use std::path::Path;
@@ -48,9 +48,7 @@ fn main() -> Result<(), Box<dyn Error>> {
                 for draw in 0..DRAWS {
                     let queries = make_queries(7, n * DRAWS + draw, 0, q, &gt, None);
                     let logits = model.logits_at(&features, &queries)?.swap_remove(0);
-                    let max = logits.iter().copied().fold(f32::MIN, f32::max) as f64;
-                    let lse = max + logits.iter().map(|&v| (v as f64 - max).exp()).sum::<f64>().ln();
-                    let log_share = logits[q - 1] as f64 - lse;
+                    let log_share = logits[q - 1] as f64 - logsumexp(&logits);
                     estimate[k] += log_share + (q as f64).ln() - ln_pi2;
                     share[k] += log_share.exp();
                 }
