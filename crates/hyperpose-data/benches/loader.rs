@@ -34,6 +34,7 @@ fn bench(c: &mut Criterion) {
             workers: 0,
             start_batch: 0,
             label_repeats: Vec::new(),
+            in_plane_rotation: Default::default(),
         };
         let mut loader = Loader::new(source(), config).expect("loader");
         g.throughput(Throughput::Elements(batch as u64));
@@ -47,6 +48,7 @@ fn bench(c: &mut Criterion) {
         workers: 0,
         start_batch: 0,
         label_repeats: Vec::new(),
+        in_plane_rotation: Default::default(),
     };
     let mut loader =
         Loader::new(DataSource::Synthetic { shapes: Shape::ALL.to_vec(), seed: 0 }, config).expect("loader");

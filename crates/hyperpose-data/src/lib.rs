@@ -7,6 +7,7 @@
 //! - [`pascal3d`]: Pascal3D+ 1.1 annotations (MATLAB `.mat`), the common train/test split,
 //!   box crops, and RenderForCNN synthetic images.
 //! - [`render`]: the synthetic SYMSOL renderer.
+//! - [`augment`]: in-plane rotation of training images, their labels turned with them.
 //! - [`loader`]: seeded, shuffled, resumable batching on worker threads into [`Batch`]es.
 //!
 //! Every reader streams (a split is never held in memory) and every bad input — a corrupt or
@@ -28,6 +29,7 @@
 //! assert_eq!(hyperpose_data::symsol::parse_shapes("symsol2").unwrap().len(), 3);
 //! ```
 
+pub mod augment;
 pub mod error;
 pub mod example;
 pub mod loader;

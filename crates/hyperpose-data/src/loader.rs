@@ -37,6 +37,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
+use crate::augment::{self, InPlaneRotation};
 use crate::error::{DataError, Location};
 use crate::pascal3d::{self, Annotation, SyntheticImage};
 use crate::symsol::{self, check_rotation, decode_image};
@@ -99,6 +100,10 @@ pub struct LoaderConfig {
     /// repeat is visited once per epoch) and keeps resuming O(1). 0 is refused (leave a
     /// shape or class out of the selection instead), and so is more than [`MAX_LABEL_REPEAT`].
     pub label_repeats: Vec<u32>,
+    /// In-plane turns of the training images, their labels turned with them
+    /// ([`crate::augment`]): item `p`'s angle is [`InPlaneRotation::angle`] of `(seed, p)`, so
+    /// resuming still yields the uninterrupted run's batches. The default turns nothing.
+    pub in_plane_rotation: InPlaneRotation,
 }
 
 impl Default for LoaderConfig {
@@ -111,6 +116,7 @@ impl Default for LoaderConfig {
             workers: 0,
             start_batch: 0,
             label_repeats: Vec::new(),
+            in_plane_rotation: InPlaneRotation::None,
         }
     }
 }
@@ -611,6 +617,20 @@ impl Producer {
                     .map(|&(is_real, i)| if is_real { real.load(i, size) } else { synth.load(i, size) })
                     .collect::<Result<_, _>>()?
             }
+        };
+        let turn = self.config.in_plane_rotation;
+        let items = if turn == InPlaneRotation::None {
+            items
+        } else {
+            let seed = self.config.seed;
+            items
+                .into_par_iter()
+                .zip(positions)
+                .map(|((img, rot, label), p)| {
+                    let angle = turn.angle(seed, p);
+                    (augment::rotate_image(&img, angle), augment::roll_label(&rot, angle), label)
+                })
+                .collect()
         };
         Ok(to_batch(items, self.config.image_size))
     }

@@ -374,6 +374,7 @@ fn loader_crops_and_mixes_synthetic_images() {
         workers: 2,
         start_batch: 0,
         label_repeats: Vec::new(),
+        in_plane_rotation: Default::default(),
     };
     let source = |synthetic, real_fraction| DataSource::Pascal3d {
         path: dir.path().into(),

@@ -6,6 +6,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
+use hyperpose_data::augment::InPlaneRotation;
 use serde::{Deserialize, Serialize};
 
 use crate::embedding::EmbeddingConfig;
@@ -195,6 +196,37 @@ pub struct TrainConfig {
     /// default, as in the paper): `queries`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub loss_queries: Option<usize>,
+    /// Turn each training image about the camera axis, its label with it
+    /// ([`hyperpose_data::augment`]): `"none"`, `"quarter-turns"` (0°, 90°, 180° or 270°, no
+    /// resampling), `"uniform"` (any angle, bilinear) or `"uniform:D"` (at most D degrees
+    /// either way). SYMSOL data only: the label's turn
+    /// assumes a camera whose axis is world z through the image centre, the renderer's frame.
+    /// Why a knob: on SYMSOL I-lite the model fits its 4000 images per shape 2 nats better
+    /// than the test images (docs/results.md, #44), and a turned image is a new view with an
+    /// exact label. `"none"` (the default, as in the paper): the images as stored.
+    #[serde(with = "in_plane_serde", skip_serializing_if = "is_no_turn")]
+    pub in_plane_rotation: InPlaneRotation,
+}
+
+fn is_no_turn(r: &InPlaneRotation) -> bool {
+    *r == InPlaneRotation::None
+}
+
+/// [`InPlaneRotation`] as its name in TOML.
+mod in_plane_serde {
+    use hyperpose_data::augment::InPlaneRotation;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(r: &InPlaneRotation, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&r.name())
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<InPlaneRotation, D::Error> {
+        let name = String::deserialize(d)?;
+        InPlaneRotation::from_name(&name).ok_or_else(|| {
+            serde::de::Error::custom(format!("unknown in_plane_rotation `{name}`: expected none, quarter-turns, uniform or uniform:DEGREES (0 < DEGREES ≤ 180)"))
+        })
+    }
 }
 
 /// Kind of dataset at [`TrainConfig::data`].
@@ -238,6 +270,7 @@ impl Default for TrainConfig {
             head_lr_scale: 1.0,
             shape_repeats: BTreeMap::new(),
             loss_queries: None,
+            in_plane_rotation: InPlaneRotation::None,
         }
     }
 }
@@ -294,6 +327,14 @@ impl TrainConfig {
             if m < self.queries {
                 return bad(format!("loss_queries must be at least queries ({}), got {m}", self.queries));
             }
+        }
+        if self.in_plane_rotation != InPlaneRotation::None && self.data_format != DataFormat::Symsol {
+            // Pascal3D+'s labels are object-to-camera in its own frame; a turn would need
+            // its in-plane angle, not ours.
+            return bad(format!(
+                "in_plane_rotation = \"{}\" applies to SYMSOL data only",
+                self.in_plane_rotation.name()
+            ));
         }
         if self.image_size < 32 {
             return bad(format!("image_size must be at least 32 pixels, got {}", self.image_size));
@@ -468,6 +509,33 @@ mod tests {
         assert!(e.contains("l.toml") && e.contains("loss_queries must be at least queries (1024), got 512"), "{e}");
         let e = TrainConfig::from_toml("query_mode = \"grid\"\nloss_queries = 8192\n", p).unwrap_err().to_string();
         assert!(e.contains("random\" only"), "{e}");
+    }
+
+    #[test]
+    fn in_plane_rotation_parses_validates_and_round_trips() {
+        let p = Path::new("r.toml");
+        for (name, want) in [
+            ("none", InPlaneRotation::None),
+            ("quarter-turns", InPlaneRotation::QuarterTurns),
+            ("uniform", InPlaneRotation::Uniform { max_deg: 180.0 }),
+            ("uniform:30", InPlaneRotation::Uniform { max_deg: 30.0 }),
+        ] {
+            let cfg = TrainConfig::from_toml(&format!("in_plane_rotation = \"{name}\"\n"), p).unwrap();
+            assert_eq!(cfg.in_plane_rotation, want);
+            assert_eq!(TrainConfig::from_toml(&cfg.to_toml(), p).unwrap(), cfg);
+        }
+        assert!(TrainConfig::default().to_toml().find("in_plane_rotation").is_none());
+        let turned =
+            TrainConfig { in_plane_rotation: InPlaneRotation::Uniform { max_deg: 180.0 }, ..TrainConfig::default() };
+        assert!(turned.to_toml().contains("in_plane_rotation = \"uniform\""));
+        let e = TrainConfig::from_toml("in_plane_rotation = \"quarter\"\n", p).unwrap_err().to_string();
+        assert!(e.contains("r.toml") && e.contains("expected none, quarter-turns, uniform or uniform:DEGREES"), "{e}");
+        let e = TrainConfig::from_toml("in_plane_rotation = \"uniform:200\"\n", p).unwrap_err().to_string();
+        assert!(e.contains("uniform:200"), "{e}");
+        let e = TrainConfig::from_toml("data_format = \"pascal3d\"\nin_plane_rotation = \"uniform\"\n", p)
+            .unwrap_err()
+            .to_string();
+        assert!(e.contains("r.toml") && e.contains("SYMSOL data only"), "{e}");
     }
 
     #[test]

@@ -199,6 +199,7 @@ fn open_loader(cfg: &TrainConfig, start_batch: u64) -> Result<Loader> {
             workers: cfg.workers,
             start_batch,
             label_repeats: label_repeats(cfg),
+            in_plane_rotation: cfg.in_plane_rotation,
         },
     )
     .map_err(|e| ModelError::Data(e.to_string()))
@@ -629,6 +630,24 @@ pub fn run_files(run_dir: &Path) -> [PathBuf; 5] {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn in_plane_rotation_reaches_the_loader() {
+        use hyperpose_data::augment::{roll_label, InPlaneRotation};
+        let plain =
+            TrainConfig { batch_size: 3, image_size: 32, shapes: vec!["cube".into()], ..TrainConfig::default() };
+        let turned = TrainConfig { in_plane_rotation: InPlaneRotation::QuarterTurns, ..plain.clone() };
+        let a = open_loader(&plain, 1).unwrap().next().unwrap().unwrap();
+        let b = open_loader(&turned, 1).unwrap().next().unwrap().unwrap();
+        let mut moved = 0;
+        for i in 0..3 {
+            let angle = InPlaneRotation::QuarterTurns.angle(plain.seed, 3 + i as u64);
+            assert_eq!(b.rotations[i], roll_label(&a.rotations[i], angle));
+            moved += usize::from(angle != 0.0);
+        }
+        assert_ne!(a.images, b.images);
+        assert!(moved > 0);
+    }
 
     #[test]
     fn shape_repeats_become_the_loaders_per_label_list() {

@@ -95,6 +95,7 @@ fn batches(n: usize) -> Vec<Batch> {
             workers: 1,
             start_batch: 0,
             label_repeats: Vec::new(),
+            in_plane_rotation: Default::default(),
         },
     )
     .unwrap();

@@ -61,6 +61,7 @@ fn cube_batch(batch_size: usize) -> hyperpose_data::Batch {
             workers: 1,
             start_batch: 0,
             label_repeats: Vec::new(),
+            in_plane_rotation: Default::default(),
         },
     )
     .unwrap()

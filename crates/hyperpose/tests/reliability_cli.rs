@@ -309,6 +309,8 @@ fn bad_flags_and_files_fail_before_writing_anything() {
         (vec!["--device".into(), "tpu".into()], "tpu"),
         (vec!["--data-format".into(), "coco".into()], "coco"),
         (vec!["--batch-size".into(), "two".into()], "two"),
+        (vec!["--in-plane-rotation".into(), "spin".into()], "--in-plane-rotation spin"),
+        (vec!["--in-plane-rotation".into(), "uniform:400".into()], "uniform:400"),
         (vec!["--config".into(), root.join("missing.toml").display().to_string()], "missing.toml"),
         (vec!["--config".into(), broken.display().to_string()], "broken.toml"),
         (vec!["--config".into(), typo.display().to_string()], "iteratons"),
@@ -336,6 +338,22 @@ fn bad_flags_and_files_fail_before_writing_anything() {
     assert_eq!(o.status.code(), Some(1));
     assert!(stderr(&o).contains("state.json"), "{}", stderr(&o));
     assert_eq!(std::fs::read_dir(&junk).unwrap().count(), 1, "a failed resume wrote into the folder");
+    std::fs::remove_dir_all(root).unwrap();
+}
+
+/// `--in-plane-rotation` reaches the saved config, which a resume then uses.
+#[test]
+fn in_plane_rotation_flag_is_saved_with_the_run() {
+    let root = scratch("in-plane");
+    let out = root.join("run");
+    let o = train_new(&config(&root, 2, ""), &out).args(["--in-plane-rotation", "uniform:30"]).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let saved = std::fs::read_to_string(out.join("config.toml")).unwrap();
+    assert!(saved.contains("in_plane_rotation = \"uniform:30\""), "{saved}");
+    let o = train_resume(&out).args(["--iterations", "4"]).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert_eq!(state_step(&out), 4);
+    assert!(std::fs::read_to_string(out.join("config.toml")).unwrap().contains("uniform:30"));
     std::fs::remove_dir_all(root).unwrap();
 }
 

@@ -59,6 +59,12 @@ pub struct Args {
     /// Pretrained torchvision/timm ResNet weights (.safetensors) for the backbone.
     #[arg(long)]
     pub backbone_weights: Option<PathBuf>,
+    /// Turn each training image about the camera axis and its label with it: none,
+    /// quarter-turns (0°, 90°, 180° or 270°: pixels move, none is resampled), uniform (any
+    /// angle, bilinear) or uniform:D (at most D degrees either way). SYMSOL data only.
+    /// [default: the config's, else none]
+    #[arg(long, value_name = "MODE")]
+    pub in_plane_rotation: Option<String>,
     /// Device: cpu or cuda (needs a build with `--features cuda`). [default: the config's, else cpu]
     #[arg(long)]
     pub device: Option<String>,
@@ -143,6 +149,13 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
     }
     if let Some(w) = &a.backbone_weights {
         cfg.backbone_weights = Some(w.clone());
+    }
+    if let Some(m) = &a.in_plane_rotation {
+        cfg.in_plane_rotation = hyperpose_data::augment::InPlaneRotation::from_name(m).with_context(|| {
+            format!(
+                "--in-plane-rotation {m}: expected none, quarter-turns, uniform or uniform:DEGREES (0 < DEGREES ≤ 180)"
+            )
+        })?;
     }
     if let Some(d) = &a.device {
         cfg.device = d.clone();

@@ -1,0 +1,172 @@
+//! In-plane rotation augmentation: the image turned about the camera axis, the label turned
+//! with it.
+//!
+//! Turning an image by `α` counter-clockwise about its centre shows the scene as it would
+//! look with the world turned by `Rz(α)` about the camera axis: the object is drawn at pose
+//! `Rz(α)·R` instead of `R`. That holds for any camera whose axis passes through the image
+//! centre, which is the built-in renderer's frame (orthographic, looking down world −z,
+//! columns along +x, rows along −y; `docs/renderer.md`) and IPDF's SYMSOL renders. Two things
+//! turn with the image that a real re-render would hold still: the light direction (the
+//! renderer's light is fixed in the world) and, for continuous angles, the pixel grid
+//! (bilinear resampling). The label stays exact; the images become a little more varied than
+//! the test set.
+//!
+//! Why it pays for the symmetric solids: a model learns that one appearance belongs to all
+//! of a solid's equivalent rotations only from training images that look alike but carry
+//! different labels. Each turn of a training image is one more such image.
+//!
+//! ```
+//! use hyperpose_data::augment::{camera_roll, rotate_image};
+//! use hyperpose_data::{render, Shape};
+//! use nalgebra::Rotation3;
+//!
+//! let r = Rotation3::from_euler_angles(0.3, -0.2, 1.1);
+//! let turned = rotate_image(&render::render(Shape::Cube, &r, 32), std::f64::consts::FRAC_PI_2);
+//! // A quarter turn moves pixels without resampling them, and the label turns with the image.
+//! let label = camera_roll(std::f64::consts::FRAC_PI_2) * r;
+//! assert_eq!(turned.dimensions(), (32, 32));
+//! assert!((label.matrix()[(0, 0)] + r.matrix()[(1, 0)]).abs() < 1e-12);
+//! ```
+
+use image::RgbImage;
+use nalgebra::{Rotation3, Vector3};
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+
+/// Which in-plane turns the loader applies to training images.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum InPlaneRotation {
+    /// None (the default, as in the paper).
+    #[default]
+    None,
+    /// A multiple of 90°, each of the four equally likely: pixels move, none is resampled.
+    QuarterTurns,
+    /// An angle uniform in `[−max_deg, max_deg)` degrees (the whole circle at 180), resampled
+    /// bilinearly. Why a limit: the renderer's light is fixed in the world, so a turned
+    /// image is lit from a turned direction, and small turns keep the shading close to the
+    /// test images' (docs/results.md, #44–#45).
+    Uniform {
+        /// The largest turn either way, in degrees: more than 0, at most 180.
+        max_deg: f64,
+    },
+}
+
+impl InPlaneRotation {
+    /// The name used in configs and on the command line: `none`, `quarter-turns`, `uniform`
+    /// (the whole circle) or `uniform:D` (at most D degrees either way).
+    pub fn name(self) -> String {
+        match self {
+            InPlaneRotation::None => "none".into(),
+            InPlaneRotation::QuarterTurns => "quarter-turns".into(),
+            InPlaneRotation::Uniform { max_deg: 180.0 } => "uniform".into(),
+            InPlaneRotation::Uniform { max_deg } => format!("uniform:{max_deg}"),
+        }
+    }
+
+    /// The setting with this [`InPlaneRotation::name`], if any (`uniform:D` needs
+    /// `0 < D ≤ 180`).
+    pub fn from_name(name: &str) -> Option<InPlaneRotation> {
+        match name {
+            "none" => Some(InPlaneRotation::None),
+            "quarter-turns" => Some(InPlaneRotation::QuarterTurns),
+            "uniform" => Some(InPlaneRotation::Uniform { max_deg: 180.0 }),
+            _ => {
+                let max_deg: f64 = name.strip_prefix("uniform:")?.parse().ok()?;
+                (max_deg > 0.0 && max_deg <= 180.0).then_some(InPlaneRotation::Uniform { max_deg })
+            }
+        }
+    }
+
+    /// The turn, in radians, given to item `p` of a training stream with this seed: a pure
+    /// function of both, so that a resumed run turns every image as the uninterrupted run did.
+    pub fn angle(self, seed: u64, p: u64) -> f64 {
+        let draw = || {
+            let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x524F_4C4C_524F_4C4C);
+            rng.set_stream(p);
+            rng
+        };
+        match self {
+            InPlaneRotation::None => 0.0,
+            InPlaneRotation::QuarterTurns => f64::from(draw().random_range(0..4u32)) * std::f64::consts::FRAC_PI_2,
+            // The whole circle as [0, 2π): the same turns as [−π, π), drawn as the first runs drew them.
+            InPlaneRotation::Uniform { max_deg: 180.0 } => draw().random::<f64>() * std::f64::consts::TAU,
+            InPlaneRotation::Uniform { max_deg } => (2.0 * draw().random::<f64>() - 1.0) * max_deg.to_radians(),
+        }
+    }
+}
+
+/// The rotation by `angle` about the camera axis (world +z) that turns the scene
+/// counter-clockwise on screen by `angle`.
+pub fn camera_roll(angle: f64) -> Rotation3<f64> {
+    Rotation3::from_axis_angle(&Vector3::z_axis(), angle)
+}
+
+/// `(cos, sin)` of `angle`, exact at multiples of 90° so that quarter turns move whole pixels.
+fn cos_sin(angle: f64) -> (f64, f64) {
+    let quarters = angle / std::f64::consts::FRAC_PI_2;
+    if (quarters - quarters.round()).abs() < 1e-12 {
+        match (quarters.round() as i64).rem_euclid(4) {
+            0 => (1.0, 0.0),
+            1 => (0.0, 1.0),
+            2 => (-1.0, 0.0),
+            _ => (0.0, -1.0),
+        }
+    } else {
+        (angle.cos(), angle.sin())
+    }
+}
+
+/// `image` turned counter-clockwise by `angle` radians about its centre, the same size.
+///
+/// Each output pixel centre is turned back onto the input and sampled bilinearly; points
+/// past the input's border take the nearest border pixel (the solids' renders have a uniform
+/// background there). At multiples of 90° on a square image every sample lands on a pixel
+/// centre, so the output is an exact permutation of the input's pixels.
+pub fn rotate_image(image: &RgbImage, angle: f64) -> RgbImage {
+    let (w, h) = image.dimensions();
+    let mut out = RgbImage::new(w, h);
+    if w == 0 || h == 0 {
+        return out;
+    }
+    let (c, s) = cos_sin(angle);
+    let (cx, cy) = (f64::from(w) / 2.0, f64::from(h) / 2.0);
+    let raw = image.as_raw();
+    let at = |col: usize, row: usize, ch: usize| f64::from(raw[(row * w as usize + col) * 3 + ch]);
+    for (col, row, px) in out.enumerate_pixels_mut() {
+        // Screen coordinates with y up, so that a positive angle turns counter-clockwise.
+        let u = f64::from(col) + 0.5 - cx;
+        let v = cy - (f64::from(row) + 0.5);
+        let (us, vs) = (c * u + s * v, -s * u + c * v);
+        let sc = (us + cx - 0.5).clamp(0.0, f64::from(w - 1));
+        let sr = (cy - vs - 0.5).clamp(0.0, f64::from(h - 1));
+        let (c0, r0) = (sc.floor() as usize, sr.floor() as usize);
+        let (c1, r1) = ((c0 + 1).min(w as usize - 1), (r0 + 1).min(h as usize - 1));
+        let (fc, fr) = (sc - c0 as f64, sr - r0 as f64);
+        for ch in 0..3 {
+            let top = at(c0, r0, ch) * (1.0 - fc) + at(c1, r0, ch) * fc;
+            let bottom = at(c0, r1, ch) * (1.0 - fc) + at(c1, r1, ch) * fc;
+            px.0[ch] = (top * (1.0 - fr) + bottom * fr).round().clamp(0.0, 255.0) as u8;
+        }
+    }
+    out
+}
+
+/// A row-major rotation label (the loader's [`crate::Batch::rotations`]) turned by
+/// [`camera_roll`] on the left, in f64 and rounded once to f32.
+pub fn roll_label(rotation: &[f32; 9], angle: f64) -> [f32; 9] {
+    let (c, s) = cos_sin(angle);
+    let m = rotation.map(f64::from);
+    let mut out = [0f32; 9];
+    for j in 0..3 {
+        out[j] = (c * m[j] - s * m[3 + j]) as f32;
+        out[3 + j] = (s * m[j] + c * m[3 + j]) as f32;
+        out[6 + j] = rotation[6 + j];
+    }
+    out
+}
+
+/// An example turned in-plane: the image by [`rotate_image`], its rotation by
+/// [`camera_roll`] on the left.
+pub fn roll_example(image: &RgbImage, rotation: &Rotation3<f64>, angle: f64) -> (RgbImage, Rotation3<f64>) {
+    (rotate_image(image, angle), camera_roll(angle) * rotation)
+}
