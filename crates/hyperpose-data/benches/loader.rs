@@ -1,10 +1,12 @@
 //! Loader throughput: 64×64 and 224×224 training batches from a TFDS folder of real-looking
-//! 224×224 renders, and on-the-fly synthetic batches.
+//! 224×224 renders (64×64 also with in-plane turns, which resample every image), and
+//! on-the-fly synthetic batches.
 //!
 //! Targets (2-core machine): 64×64 batches of 16 at least 10× faster than a training step
 //! (0.3–1 s), i.e. > 530 images/s; 224×224 at ≥ 500 images/s.
 
 use criterion::{criterion_group, criterion_main, Criterion, Throughput};
+use hyperpose_data::augment::InPlaneRotation;
 use hyperpose_data::symsol::{self, WriteSpec};
 use hyperpose_data::{render, DataSource, Loader, LoaderConfig, Shape, Split};
 
@@ -25,7 +27,12 @@ fn bench(c: &mut Criterion) {
     let mut g = c.benchmark_group("loader");
     g.sample_size(10);
     g.measurement_time(std::time::Duration::from_secs(4));
-    for (name, size, batch) in [("tfds_64px_batch16", 64, 16), ("tfds_224px_batch16", 224, 16)] {
+    let turned = InPlaneRotation::Uniform { max_deg: 30.0 };
+    for (name, size, batch, turn) in [
+        ("tfds_64px_batch16", 64, 16, InPlaneRotation::None),
+        ("tfds_64px_batch16_turned", 64, 16, turned),
+        ("tfds_224px_batch16", 224, 16, InPlaneRotation::None),
+    ] {
         let config = LoaderConfig {
             batch_size: batch,
             image_size: size,
@@ -34,7 +41,7 @@ fn bench(c: &mut Criterion) {
             workers: 0,
             start_batch: 0,
             label_repeats: Vec::new(),
-            in_plane_rotation: Default::default(),
+            in_plane_rotation: turn,
         };
         let mut loader = Loader::new(source(), config).expect("loader");
         g.throughput(Throughput::Elements(batch as u64));
