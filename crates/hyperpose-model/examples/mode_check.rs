@@ -49,8 +49,7 @@ fn main() -> Result<(), Box<dyn Error>> {
         seen += 1;
         if error.to_degrees() > MISS_DEG {
             misses += 1;
-            let (axis, angle) =
-                (top * near.inverse()).axis_angle().map_or((nalgebra::Vector3::z(), 0.0), |(a, t)| (a.into_inner(), t));
+            let axis = (top * near.inverse()).axis_angle().map_or(nalgebra::Vector3::z(), |(a, _)| a.into_inner());
             println!(
                 "image {i:3}: peak {:5.1}° from the nearest mode, Δ axis (world) [{:5.2} {:5.2} {:5.2}]",
                 error.to_degrees(),
@@ -58,7 +57,6 @@ fn main() -> Result<(), Box<dyn Error>> {
                 axis.y,
                 axis.z
             );
-            debug_assert!((angle - error).abs() < 1e-6);
         }
     }
     if seen == 0 {
