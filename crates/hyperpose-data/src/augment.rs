@@ -63,6 +63,9 @@ impl InPlaneRotation {
         }
     }
 
+    /// The accepted names, for error messages.
+    pub const NAMES: &'static str = "none, quarter-turns, uniform or uniform:DEGREES (0 < DEGREES ≤ 180)";
+
     /// The setting with this [`InPlaneRotation::name`], if any (`uniform:D` needs
     /// `0 < D ≤ 180`).
     pub fn from_name(name: &str) -> Option<InPlaneRotation> {

@@ -224,7 +224,7 @@ mod in_plane_serde {
     pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<InPlaneRotation, D::Error> {
         let name = String::deserialize(d)?;
         InPlaneRotation::from_name(&name).ok_or_else(|| {
-            serde::de::Error::custom(format!("unknown in_plane_rotation `{name}`: expected none, quarter-turns, uniform or uniform:DEGREES (0 < DEGREES ≤ 180)"))
+            serde::de::Error::custom(format!("unknown in_plane_rotation `{name}`: expected {}", InPlaneRotation::NAMES))
         })
     }
 }

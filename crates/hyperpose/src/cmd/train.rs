@@ -152,9 +152,7 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
     }
     if let Some(m) = &a.in_plane_rotation {
         cfg.in_plane_rotation = hyperpose_data::augment::InPlaneRotation::from_name(m).with_context(|| {
-            format!(
-                "--in-plane-rotation {m}: expected none, quarter-turns, uniform or uniform:DEGREES (0 < DEGREES ≤ 180)"
-            )
+            format!("--in-plane-rotation {m}: expected {}", hyperpose_data::augment::InPlaneRotation::NAMES)
         })?;
     }
     if let Some(d) = &a.device {
