@@ -268,6 +268,14 @@ fn linear_matches_candle_and_finite_differences() {
         let g = linear(&x, w.as_tensor(), &bias).unwrap().sum_all().unwrap().backward().unwrap();
         assert!(g.get(&x).is_none() && g.get(w.as_tensor()).is_some());
     }
+    // An empty batch gives a zero weight gradient (∂w is built without zeroing, by gemms
+    // that have nothing to sum here).
+    let w = Var::from_tensor(&Tensor::ones((600, 3), DType::F32, &dev).unwrap()).unwrap();
+    let x = Tensor::zeros((0, 3), DType::F32, &dev).unwrap();
+    let bias = Tensor::zeros(600, DType::F32, &dev).unwrap();
+    let g = linear(&x, w.as_tensor(), &bias).unwrap().sum_all().unwrap().backward().unwrap();
+    let dw = flat(g.get(w.as_tensor()).unwrap());
+    assert!(dw.len() == 1800 && dw.iter().all(|&v| v == 0.0), "empty batch: ∂w not zero");
     let x = Tensor::zeros((2, 3), DType::F32, &dev).unwrap();
     let w = Tensor::zeros((4, 5), DType::F32, &dev).unwrap();
     let err = linear(&x, &w, &Tensor::zeros(4, DType::F32, &dev).unwrap()).unwrap_err().to_string();

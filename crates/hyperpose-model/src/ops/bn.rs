@@ -14,7 +14,7 @@ use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Error, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::ops::conv::{cpu_slice, from_vec, with_slice, zero};
+use crate::ops::conv::{build_par, cpu_slice, from_vec, with_slice, zero};
 use crate::ops::profile;
 
 /// Per-channel mean and (biased) variance.
@@ -95,27 +95,35 @@ impl BnOp {
             (0..c).map(|ci| T::from_f64(params[ci].to_f64() / (stats.var[ci] + self.eps).sqrt())).collect();
         let shift: Vec<T> =
             (0..c).map(|ci| T::from_f64(params[c + ci].to_f64() - stats.mean[ci] * scale[ci].to_f64())).collect();
-        let mut y = vec![zero::<T>(); x.len()];
         let relu = self.relu;
-        y.par_chunks_mut(p).enumerate().for_each(|(i, yp)| {
+        let z = zero::<T>();
+        // Every element is written once, so the output is not zeroed first; one loop per case
+        // keeps each of them vectorised.
+        let y = build_par(x.len(), p, |i, yp| {
             let (sc, sh) = (scale[i % c], shift[i % c]);
             let xp = &x[i * p..][..p];
-            match residual {
-                Some(r) => {
-                    let rp = &r[i * p..][..p];
+            match residual.map(|r| &r[i * p..][..p]) {
+                Some(rp) if relu => {
                     for ((y, &x), &r) in yp.iter_mut().zip(xp).zip(rp) {
-                        *y = x * sc + sh + r;
+                        let v = x * sc + sh + r;
+                        y.write(if v > z { v } else { z });
+                    }
+                }
+                Some(rp) => {
+                    for ((y, &x), &r) in yp.iter_mut().zip(xp).zip(rp) {
+                        y.write(x * sc + sh + r);
+                    }
+                }
+                None if relu => {
+                    for (y, &x) in yp.iter_mut().zip(xp) {
+                        let v = x * sc + sh;
+                        y.write(if v > z { v } else { z });
                     }
                 }
                 None => {
                     for (y, &x) in yp.iter_mut().zip(xp) {
-                        *y = x * sc + sh;
+                        y.write(x * sc + sh);
                     }
-                }
-            }
-            if relu {
-                for y in yp.iter_mut() {
-                    *y = if *y > zero::<T>() { *y } else { zero::<T>() };
                 }
             }
         });
@@ -181,13 +189,11 @@ impl BnOp {
                 with_slice::<T, _>(grad, "batch norm backward", |gs| {
                     // The gradient at the pre-ReLU sum.
                     let gz_owned: Option<Vec<T>> = relu.then(|| {
-                        let mut gz = vec![zero::<T>(); gs.len()];
-                        gz.par_chunks_mut(p).enumerate().for_each(|(i, d)| {
+                        build_par(gs.len(), p, |i, d| {
                             for ((d, &g), &y) in d.iter_mut().zip(&gs[i * p..][..p]).zip(&ys[i * p..][..p]) {
-                                *d = if y > zero::<T>() { g } else { zero::<T>() };
+                                d.write(if y > zero::<T>() { g } else { zero::<T>() });
                             }
-                        });
-                        gz
+                        })
                     });
                     let gz: &[T] = gz_owned.as_deref().unwrap_or(gs);
                     // Σ gz and Σ gz·(x − μ) per channel.
@@ -220,11 +226,10 @@ impl BnOp {
                                 (T::from_f64(k), T::from_f64(a), T::from_f64(q), T::from_f64(stats.mean[ci]))
                             })
                             .collect();
-                        let mut dx = vec![zero::<T>(); xs.len()];
-                        dx.par_chunks_mut(p).enumerate().for_each(|(i, d)| {
+                        let dx = build_par(xs.len(), p, |i, d| {
                             let (k, a, q, m) = coef[i % c];
                             for ((d, &g), &x) in d.iter_mut().zip(&gz[i * p..][..p]).zip(&xs[i * p..][..p]) {
-                                *d = k * (g - a - (x - m) * q);
+                                d.write(k * (g - a - (x - m) * q));
                             }
                         });
                         Some(from_vec(dx, x.dims())?)

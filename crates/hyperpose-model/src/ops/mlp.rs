@@ -531,23 +531,30 @@ impl LinearOp {
         let (nb, f, n) = (self.b, self.f, self.n);
         let zero = T::from_f64(0.0);
         let one = T::from_f64(1.0);
-        let mut dw = vec![zero; n * f];
+        if nb == 0 {
+            // An empty batch: the gemms below would have no products to write ∂w with.
+            return (want_dx.then(Vec::new), vec![zero; n * f], vec![zero; n]);
+        }
+        // Not zeroed first: each task's gemm overwrites its rows of ∂w, and a 20 MB memset on
+        // one thread cost more than the gemms that follow it.
+        let mut dw: Vec<T> = Vec::with_capacity(n * f);
         let mut db = vec![zero; n];
-        let partial_dx: Vec<Vec<T>> = dw
+        let partial_dx: Vec<Vec<T>> = dw.spare_capacity_mut()[..n * f]
             .par_chunks_mut(LINEAR_ROWS * f)
             .zip(db.par_chunks_mut(LINEAR_ROWS))
             .enumerate()
             .map(|(c, (dw, db))| {
                 let n0 = c * LINEAR_ROWS;
                 let len = db.len();
-                // SAFETY: dw is len×f; dyᵀ's rows n0..n0+len are dy's columns (row stride 1,
-                // column stride n); x is nb×f.
+                // SAFETY: dw is len×f, every element written (not read: no accumulation);
+                // dyᵀ's rows n0..n0+len are dy's columns (row stride 1, column stride n); x
+                // is nb×f.
                 unsafe {
                     gemm_strided(
                         len,
                         f,
                         nb,
-                        dw.as_mut_ptr(),
+                        dw.as_mut_ptr().cast::<T>(),
                         f as isize,
                         dy.as_ptr().add(n0),
                         1,
@@ -592,6 +599,8 @@ impl LinearOp {
                 dx
             })
             .collect();
+        // SAFETY: the chunks cover 0..n·f, and each task's gemm wrote all of its chunk.
+        unsafe { dw.set_len(n * f) };
         let dx = want_dx.then(|| {
             let mut dx = vec![zero; nb * f];
             for p in &partial_dx {
