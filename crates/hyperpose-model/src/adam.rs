@@ -120,21 +120,6 @@ impl InplaceOp1 for FusedStep<'_> {
     }
 }
 
-/// `Σ x²` in f64 with eight independent accumulators, in a fixed order. A single running sum
-/// waits on one f64 addition per element: on the tuned model's 7.7 M gradients that took
-/// 4.8 ms of a training step, this 2.2 ms (`hyperpose train --profile`, `step.grad_norm`).
-fn sum_squares(c: &[f32]) -> f64 {
-    let mut acc = [0.0f64; 8];
-    let chunks = c.chunks_exact(8);
-    let tail: f64 = chunks.remainder().iter().map(|&x| f64::from(x) * f64::from(x)).sum();
-    for x in chunks {
-        for j in 0..8 {
-            acc[j] += f64::from(x[j]) * f64::from(x[j]);
-        }
-    }
-    acc.iter().sum::<f64>() + tail
-}
-
 impl Adam {
     /// An optimiser for `params` (name, variable), moments at zero.
     pub fn new(params: Vec<(String, Var)>, cfg: AdamConfig) -> Result<Self> {
@@ -190,7 +175,9 @@ impl Adam {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
             total += match var.device() {
                 Device::Cpu if g.dtype() == DType::F32 => crate::ops::conv::with_slice::<f32, _>(g, "adam", |gs| {
-                    let partial = sum_squares;
+                    // Eight accumulators (batch norm's `sum2`): one running sum waited on the
+                    // adder for each of the 7.7 M gradients, 4.8 ms of a step against 2.2 ms.
+                    let partial = |c: &[f32]| crate::ops::bn::sum2(c, c, |x, _| x * x);
                     Ok(if gs.len() >= 2 * CHUNK {
                         let parts: Vec<f64> = gs.par_chunks(CHUNK).map(partial).collect();
                         parts.iter().sum::<f64>()

@@ -46,7 +46,7 @@ fn bcp(dims: &[usize]) -> Result<(usize, usize, usize)> {
 /// `Σ f(a[i], b[i])` in f64 with eight independent accumulators (a single running sum is
 /// bound by the latency of one addition per element).
 #[inline]
-fn sum2<T: WithDType>(a: &[T], b: &[T], f: impl Fn(f64, f64) -> f64) -> f64 {
+pub(crate) fn sum2<T: WithDType>(a: &[T], b: &[T], f: impl Fn(f64, f64) -> f64) -> f64 {
     let mut acc = [0.0f64; 8];
     let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
     let tail: f64 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| f(x.to_f64(), y.to_f64())).sum();
