@@ -42,6 +42,7 @@ fn bench(c: &mut Criterion) {
             start_batch: 0,
             label_repeats: Vec::new(),
             in_plane_rotation: turn,
+            mirror: Default::default(),
         };
         let mut loader = Loader::new(source(), config).expect("loader");
         g.throughput(Throughput::Elements(batch as u64));
@@ -56,6 +57,7 @@ fn bench(c: &mut Criterion) {
         start_batch: 0,
         label_repeats: Vec::new(),
         in_plane_rotation: Default::default(),
+        mirror: Default::default(),
     };
     let mut loader =
         Loader::new(DataSource::Synthetic { shapes: Shape::ALL.to_vec(), seed: 0 }, config).expect("loader");

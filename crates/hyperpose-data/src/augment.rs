@@ -15,6 +15,14 @@
 //! of a solid's equivalent rotations only from training images that look alike but carry
 //! different labels. Each turn of a training image is one more such image.
 //!
+//! Mirror images ([`Mirror`]): every SYMSOL solid has a mirror symmetry `P` (an improper
+//! orthogonal matrix with `P·X = X` for the solid's point set `X`), so the mirror image of a
+//! render of `R·X` across a line through the image centre is a render of `M·R·X = (M·R·P)·X`,
+//! where `M` is the reflection of the world across the plane through the camera axis and that
+//! line. `M·R·P` is a proper rotation, so the mirrored image has an exact label. The shading
+//! stays exact too when the line is the light's own direction on screen ([`Mirror::Light`]):
+//! then `M` leaves the light where it is, and `n·L` is the same for every mirrored normal.
+//!
 //! ```
 //! use hyperpose_data::augment::{camera_roll, rotate_image};
 //! use hyperpose_data::{render, Shape};
@@ -98,6 +106,140 @@ impl InPlaneRotation {
     }
 }
 
+/// Which mirror images the loader makes of training images (each image mirrored or not, with
+/// equal odds, before any in-plane turn).
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub enum Mirror {
+    /// None (the default, as in the paper).
+    #[default]
+    None,
+    /// Across the built-in renderer's light direction on screen ([`LIGHT_LINE_DEG`]): the
+    /// mirrored image is exactly what the renderer draws at the mirrored label, shading
+    /// included. On renders lit from elsewhere it is a mirror across that same line.
+    Light,
+    /// Across the line through the image centre at `deg` degrees counter-clockwise from the
+    /// image's +x axis (its rows' direction): exact geometry; the light is mirrored with the
+    /// scene unless the line is the light's own direction.
+    Line {
+        /// The line's angle in degrees, in `[0, 180)`.
+        deg: f64,
+    },
+}
+
+/// Angle on screen, in degrees from +x counter-clockwise, of the built-in renderer's light
+/// direction `(0.40, 0.50, 0.77)` projected onto the image plane: `atan2(0.50, 0.40)`.
+pub const LIGHT_LINE_DEG: f64 = 51.340_191_745_909_91;
+
+impl Mirror {
+    /// The name used in configs and on the command line: `none`, `light` or `line:DEG`.
+    pub fn name(self) -> String {
+        match self {
+            Mirror::None => "none".into(),
+            Mirror::Light => "light".into(),
+            Mirror::Line { deg } => format!("line:{deg}"),
+        }
+    }
+
+    /// The accepted names, for error messages.
+    pub const NAMES: &'static str = "none, light or line:DEGREES (0 ≤ DEGREES < 180)";
+
+    /// The setting with this [`Mirror::name`], if any.
+    pub fn from_name(name: &str) -> Option<Mirror> {
+        match name {
+            "none" => Some(Mirror::None),
+            "light" => Some(Mirror::Light),
+            _ => {
+                let deg: f64 = name.strip_prefix("line:")?.parse().ok()?;
+                (deg.is_finite() && (0.0..180.0).contains(&deg)).then_some(Mirror::Line { deg })
+            }
+        }
+    }
+
+    /// The mirror line's angle in radians, `None` for [`Mirror::None`].
+    pub fn line_angle(self) -> Option<f64> {
+        match self {
+            Mirror::None => None,
+            Mirror::Light => Some(LIGHT_LINE_DEG.to_radians()),
+            Mirror::Line { deg } => Some(deg.to_radians()),
+        }
+    }
+
+    /// Whether item `p` of a training stream with this seed is mirrored: a fair coin that is
+    /// a pure function of both (so resuming mirrors what the uninterrupted run did), drawn
+    /// from its own stream so that the in-plane turns stay those of a run without mirrors.
+    pub fn flips(self, seed: u64, p: u64) -> bool {
+        if self == Mirror::None {
+            return false;
+        }
+        let mut rng = ChaCha8Rng::seed_from_u64(seed ^ 0x4D49_5252_4F52_4D49);
+        rng.set_stream(p);
+        rng.random::<bool>()
+    }
+}
+
+/// The mirror symmetry `P` of a SYMSOL solid in its own frame, row-major: the reflection
+/// `x → −x`, which maps each of the eight solids (marks included) onto itself. The
+/// tetrahedron's frame is the cube corners' turned by `Rz(π/4)`, which turns their mirror
+/// plane `x = y` into `x = 0`; the icosahedron's vertices, the cyclic permutations of
+/// `(0, ±1, ±φ)`, take any sign change; the cone and the cylinder have their axes along z;
+/// tetX's red face is opposite a vertex with `x = 0`, and the marks of cylO and sphereX
+/// lie in the plane `x = 0` (checked against the renderer in the tests).
+pub fn object_mirror(_shape: crate::Shape) -> [f64; 9] {
+    [-1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+}
+
+/// The reflection of the world across the plane through the camera axis (world z) and the
+/// screen line at `line_angle` radians from +x, row-major.
+pub fn world_mirror(line_angle: f64) -> [f64; 9] {
+    let (c2, s2) = ((2.0 * line_angle).cos(), (2.0 * line_angle).sin());
+    [c2, s2, 0.0, s2, -c2, 0.0, 0.0, 0.0, 1.0]
+}
+
+fn mul3(a: &[f64; 9], b: &[f64; 9]) -> [f64; 9] {
+    let mut out = [0.0; 9];
+    for i in 0..3 {
+        for j in 0..3 {
+            out[3 * i + j] = (0..3).map(|k| a[3 * i + k] * b[3 * k + j]).sum();
+        }
+    }
+    out
+}
+
+/// A row-major rotation label mirrored: `M·R·P` with `M` = [`world_mirror`] of `line_angle`
+/// and `P` = [`object_mirror`] of the shape, in f64.
+pub fn mirror_label(rotation: &[f64; 9], line_angle: f64, shape: crate::Shape) -> [f64; 9] {
+    mul3(&mul3(&world_mirror(line_angle), rotation), &object_mirror(shape))
+}
+
+/// `image` mirrored across the line through its centre at `line_angle` radians
+/// counter-clockwise from +x, the same size, sampled bilinearly as [`rotate_image`] samples.
+pub fn mirror_image(image: &RgbImage, line_angle: f64) -> RgbImage {
+    let m = world_mirror(line_angle);
+    warp_image(image, [[m[0], m[1]], [m[3], m[4]]])
+}
+
+/// A training example mirrored (or not) and then turned: the image resampled once, by the
+/// composite of the two, and the label `Rz(angle)·M·R·P` (or `Rz(angle)·R`) rounded once to
+/// f32. With `mirror = None` this is exactly [`rotate_image`] and [`roll_label`].
+pub fn mirror_and_roll(
+    image: &RgbImage,
+    rotation: &[f32; 9],
+    shape: crate::Shape,
+    mirror: Option<f64>,
+    angle: f64,
+) -> (RgbImage, [f32; 9]) {
+    let Some(line) = mirror else {
+        return (rotate_image(image, angle), roll_label(rotation, angle));
+    };
+    let (c, s) = cos_sin(angle);
+    let m = world_mirror(line);
+    // Output pixel p samples the input at M·Rz(−angle)·p (M is its own inverse).
+    let back = [[m[0] * c - m[1] * s, m[0] * s + m[1] * c], [m[3] * c - m[4] * s, m[3] * s + m[4] * c]];
+    let label = mirror_label(&rotation.map(f64::from), line, shape);
+    let roll = [c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0];
+    (warp_image(image, back), mul3(&roll, &label).map(|v| v as f32))
+}
+
 /// The rotation by `angle` about the camera axis (world +z) that turns the scene
 /// counter-clockwise on screen by `angle`.
 pub fn camera_roll(angle: f64) -> Rotation3<f64> {
@@ -126,12 +268,19 @@ fn cos_sin(angle: f64) -> (f64, f64) {
 /// background there). At multiples of 90° on a square image every sample lands on a pixel
 /// centre, so the output is an exact permutation of the input's pixels.
 pub fn rotate_image(image: &RgbImage, angle: f64) -> RgbImage {
+    let (c, s) = cos_sin(angle);
+    warp_image(image, [[c, s], [-s, c]])
+}
+
+/// `image` resampled so that the output pixel at screen offset `p` (from the centre, y up)
+/// shows the input at `back·p`, bilinearly; points past the border take the nearest border
+/// pixel.
+fn warp_image(image: &RgbImage, back: [[f64; 2]; 2]) -> RgbImage {
     let (w, h) = image.dimensions();
     let mut out = RgbImage::new(w, h);
     if w == 0 || h == 0 {
         return out;
     }
-    let (c, s) = cos_sin(angle);
     let (cx, cy) = (f64::from(w) / 2.0, f64::from(h) / 2.0);
     let raw = image.as_raw();
     let at = |col: usize, row: usize, ch: usize| f64::from(raw[(row * w as usize + col) * 3 + ch]);
@@ -139,7 +288,7 @@ pub fn rotate_image(image: &RgbImage, angle: f64) -> RgbImage {
         // Screen coordinates with y up, so that a positive angle turns counter-clockwise.
         let u = f64::from(col) + 0.5 - cx;
         let v = cy - (f64::from(row) + 0.5);
-        let (us, vs) = (c * u + s * v, -s * u + c * v);
+        let (us, vs) = (back[0][0] * u + back[0][1] * v, back[1][0] * u + back[1][1] * v);
         let sc = (us + cx - 0.5).clamp(0.0, f64::from(w - 1));
         let sr = (cy - vs - 0.5).clamp(0.0, f64::from(h - 1));
         let (c0, r0) = (sc.floor() as usize, sr.floor() as usize);

@@ -37,7 +37,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use rayon::prelude::*;
 
-use crate::augment::{self, InPlaneRotation};
+use crate::augment::{self, InPlaneRotation, Mirror};
 use crate::error::{DataError, Location};
 use crate::pascal3d::{self, Annotation, SyntheticImage};
 use crate::symsol::{self, check_rotation, decode_image};
@@ -104,6 +104,11 @@ pub struct LoaderConfig {
     /// ([`crate::augment`]): item `p`'s angle is [`InPlaneRotation::angle`] of `(seed, p)`, so
     /// resuming still yields the uninterrupted run's batches. The default turns nothing.
     pub in_plane_rotation: InPlaneRotation,
+    /// Mirror images of the training images, their labels mirrored with them
+    /// ([`crate::augment::Mirror`]), before any in-plane turn: item `p` is mirrored when
+    /// [`Mirror::flips`] of `(seed, p)` says so. SYMSOL sources only (the label's mirror needs
+    /// the solid's own mirror symmetry). The default mirrors nothing.
+    pub mirror: Mirror,
 }
 
 impl Default for LoaderConfig {
@@ -117,6 +122,7 @@ impl Default for LoaderConfig {
             start_batch: 0,
             label_repeats: Vec::new(),
             in_plane_rotation: InPlaneRotation::None,
+            mirror: Mirror::None,
         }
     }
 }
@@ -619,7 +625,22 @@ impl Producer {
             }
         };
         let turn = self.config.in_plane_rotation;
-        let items = if turn == InPlaneRotation::None {
+        let mirror = self.config.mirror;
+        let items = if mirror != Mirror::None {
+            let seed = self.config.seed;
+            items
+                .into_par_iter()
+                .zip(positions)
+                .map(|((img, rot, label), p)| {
+                    // Loader::new admits a mirror for SYMSOL sources only, whose labels are shapes.
+                    let shape = Shape::from_label(i64::from(label))
+                        .ok_or_else(|| DataError::Config(format!("mirror: label {label} is not a SYMSOL shape")))?;
+                    let line = mirror.line_angle().filter(|_| mirror.flips(seed, p));
+                    let (img, rot) = augment::mirror_and_roll(&img, &rot, shape, line, turn.angle(seed, p));
+                    Ok((img, rot, label))
+                })
+                .collect::<Result<_, DataError>>()?
+        } else if turn == InPlaneRotation::None {
             items
         } else {
             let seed = self.config.seed;
@@ -644,6 +665,12 @@ impl Loader {
         }
         if config.image_size == 0 || config.image_size > 8192 {
             return Err(DataError::Config(format!("image_size {} is not in 1..=8192", config.image_size)));
+        }
+        if config.mirror != Mirror::None && matches!(source, DataSource::Pascal3d { .. }) {
+            return Err(DataError::Config(format!(
+                "mirror = \"{}\" applies to SYMSOL data only: a Pascal3D+ label's mirror needs the class's own symmetry plane",
+                config.mirror.name()
+            )));
         }
         let plan = build_plan(&source, &config)?;
         let len = match &plan {

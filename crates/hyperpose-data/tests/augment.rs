@@ -1,9 +1,12 @@
-//! In-plane rotation: a turned render is the render of the turned pose, and the loader turns
-//! images and labels together, reproducibly.
+//! In-plane rotation and mirror images: a turned or mirrored render is the render of the turned
+//! or mirrored pose, and the loader changes images and labels together, reproducibly.
 
 use std::f64::consts::{FRAC_PI_2, PI, TAU};
 
-use hyperpose_data::augment::{camera_roll, roll_example, roll_label, rotate_image, InPlaneRotation};
+use hyperpose_data::augment::{
+    camera_roll, mirror_and_roll, mirror_image, mirror_label, roll_example, roll_label, rotate_image, world_mirror,
+    InPlaneRotation, Mirror, LIGHT_LINE_DEG,
+};
 use hyperpose_data::render::{RenderOptions, Renderer};
 use hyperpose_data::{DataSource, Loader, LoaderConfig, Shape};
 use nalgebra::Rotation3;
@@ -139,6 +142,7 @@ fn the_loader_turns_images_and_labels_together_and_resumes() {
         start_batch,
         label_repeats: Vec::new(),
         in_plane_rotation: turn,
+        mirror: Mirror::None,
     };
     let plain = take(config(InPlaneRotation::None, 0), 3);
     let turned = take(config(InPlaneRotation::Uniform { max_deg: 180.0 }, 0), 3);
@@ -171,4 +175,143 @@ fn planar_to_image(planar: &[f32], size: u32) -> image::RgbImage {
         let k = (r * size + c) as usize;
         image::Rgb([0, 1, 2].map(|ch| (planar[ch * n + k] * 255.0).round() as u8))
     })
+}
+
+fn rotation_of(m: &[f64; 9]) -> Rotation3<f64> {
+    Rotation3::from_matrix_unchecked(nalgebra::Matrix3::from_row_slice(m))
+}
+
+#[test]
+fn a_mirrored_render_is_the_render_of_the_mirrored_pose() {
+    let base = lit(0.0);
+    let line = LIGHT_LINE_DEG.to_radians();
+    // The light's screen direction is the line: the world mirror leaves the light in place.
+    let l = nalgebra::Vector3::from(RenderOptions::default().light_dir);
+    let m = nalgebra::Matrix3::from_row_slice(&world_mirror(line));
+    assert!((m * l - l).norm() < 1e-12);
+    for (k, r) in uniform_rotations(12, 16).iter().enumerate() {
+        let shape = Shape::ALL[k % Shape::ALL.len()];
+        let img = base.render(shape, r, 64);
+        let mirrored = mirror_image(&img, line);
+        let label = rotation_of(&mirror_label(&so3_grid::to_row_major(r), line, shape));
+        // A proper rotation, so the renderer can draw it.
+        let lm = *label.matrix();
+        assert!((lm.transpose() * lm - nalgebra::Matrix3::identity()).norm() < 1e-12);
+        assert!((lm.determinant() - 1.0).abs() < 1e-12);
+        let exact = mae(&mirrored, &base.render(shape, &label, 64));
+        // The nearest wrong guesses: the unmirrored pose, and the mirror across another line,
+        // which is exact in geometry but mirrors the light with the scene.
+        let unmirrored = mae(&mirrored, &img);
+        let other = 0.3;
+        let label_other = rotation_of(&mirror_label(&so3_grid::to_row_major(r), other, shape));
+        let off_light = mae(&mirror_image(&img, other), &base.render(shape, &label_other, 64));
+        eprintln!("{shape:?}: {exact:.3} (unmirrored {unmirrored:.2}, across 17° {off_light:.2})");
+        assert!(exact < 3.0, "{shape:?}: {exact}");
+        // A wrong guess must read clearly worse (a view with the sphere's mark hidden is
+        // its own mirror image, so it is told apart by the light alone).
+        let wrong = unmirrored.max(off_light);
+        assert!(wrong > 3.0 * exact.max(0.5), "{shape:?}: a wrong mirror is as close ({unmirrored}, {off_light})");
+    }
+}
+
+#[test]
+fn mirror_then_turn_is_one_resample_of_both() {
+    let r = Rotation3::from_euler_angles(0.4, 1.0, -0.3);
+    let img = lit(0.0).render(Shape::TetX, &r, 48);
+    let rot = to_row_major_f32(&r);
+    let line = LIGHT_LINE_DEG.to_radians();
+    // No mirror: exactly the turn alone, image and label.
+    let (plain, plain_label) = mirror_and_roll(&img, &rot, Shape::TetX, None, 0.7);
+    assert_eq!(plain, rotate_image(&img, 0.7));
+    assert_eq!(plain_label, roll_label(&rot, 0.7));
+    // A quarter turn after the mirror: the label is Rz·M·R·P, the image the mirror turned.
+    let (both, label) = mirror_and_roll(&img, &rot, Shape::TetX, Some(line), FRAC_PI_2);
+    let want = camera_roll(FRAC_PI_2) * rotation_of(&mirror_label(&so3_grid::to_row_major(&r), line, Shape::TetX));
+    let got = rotation_of(&label.map(f64::from));
+    assert!(geodesic_distance(&got, &want) < 1e-6);
+    let two_steps = rotate_image(&mirror_image(&img, line), FRAC_PI_2);
+    assert!(mae(&both, &two_steps) < 0.5, "{}", mae(&both, &two_steps));
+    // And it is what the renderer draws at that label, its light turned with the image.
+    assert!(mae(&both, &lit(FRAC_PI_2).render(Shape::TetX, &want, 48)) < 3.0);
+}
+
+#[test]
+fn mirror_names_parse_and_coins_are_fair_and_seeded() {
+    for (name, want) in [("none", Mirror::None), ("light", Mirror::Light), ("line:30", Mirror::Line { deg: 30.0 })] {
+        assert_eq!(Mirror::from_name(name), Some(want));
+        assert_eq!(Mirror::from_name(&want.name()), Some(want));
+    }
+    for bad in ["mirror", "line:180", "line:-1", "line:x", "line:NaN"] {
+        assert_eq!(Mirror::from_name(bad), None, "{bad}");
+    }
+    assert!((0..100).all(|p| !Mirror::None.flips(3, p)));
+    let flips: Vec<bool> = (0..2000).map(|p| Mirror::Light.flips(3, p)).collect();
+    let n = flips.iter().filter(|f| **f).count();
+    assert!((900..1100).contains(&n), "{n} of 2000 mirrored");
+    assert_eq!(flips, (0..2000).map(|p| Mirror::Light.flips(3, p)).collect::<Vec<_>>());
+    assert_ne!(flips, (0..2000).map(|p| Mirror::Light.flips(4, p)).collect::<Vec<_>>());
+}
+
+#[test]
+fn the_loader_mirrors_images_and_labels_together_and_resumes() {
+    let config = |mirror, start_batch| LoaderConfig {
+        batch_size: 4,
+        image_size: 32,
+        seed: 2,
+        shuffle_buffer: 1,
+        workers: 1,
+        start_batch,
+        label_repeats: Vec::new(),
+        in_plane_rotation: InPlaneRotation::Uniform { max_deg: 60.0 },
+        mirror,
+    };
+    let plain = take(config(Mirror::None, 0), 3);
+    let mirrored = take(config(Mirror::Light, 0), 3);
+    let plane = 3 * 32 * 32;
+    let (mut flipped, mut kept) = (0, 0);
+    for (k, (a, b)) in plain.iter().zip(&mirrored).enumerate() {
+        assert_eq!(a.labels, b.labels);
+        for i in 0..4 {
+            let p = (k * 4 + i) as u64;
+            let turn = InPlaneRotation::Uniform { max_deg: 60.0 }.angle(2, p);
+            let got = planar_to_image(&b.images[i * plane..(i + 1) * plane], 32);
+            if Mirror::Light.flips(2, p) {
+                flipped += 1;
+                // The same shape and pose underneath: the plain item, turned back, then mirrored and turned.
+                let shape = Shape::from_label(i64::from(a.labels[i])).unwrap();
+                let plain_rot = roll_label(&a.rotations[i], -turn);
+                let (_, want) = mirror_and_roll(
+                    &image::RgbImage::new(1, 1),
+                    &plain_rot,
+                    shape,
+                    Some(LIGHT_LINE_DEG.to_radians()),
+                    turn,
+                );
+                let d =
+                    geodesic_distance(&rotation_of(&b.rotations[i].map(f64::from)), &rotation_of(&want.map(f64::from)));
+                assert!(d < 1e-5, "batch {k} item {i}: {d}");
+            } else {
+                kept += 1;
+                assert_eq!(b.rotations[i], a.rotations[i]);
+                assert_eq!(got, planar_to_image(&a.images[i * plane..(i + 1) * plane], 32));
+            }
+        }
+    }
+    assert!(flipped > 0 && kept > 0, "{flipped} mirrored, {kept} kept");
+    assert_eq!(take(config(Mirror::Light, 2), 1)[0], mirrored[2]);
+}
+
+#[test]
+fn the_loader_refuses_mirrors_of_pascal3d() {
+    let source = DataSource::Pascal3d {
+        path: std::env::temp_dir().join("no-such-pascal3d"),
+        split: hyperpose_data::Split::Train,
+        classes: vec!["car".into()],
+        synthetic: None,
+        real_fraction: 0.25,
+    };
+    let Err(e) = Loader::new(source, LoaderConfig { mirror: Mirror::Light, ..LoaderConfig::default() }) else {
+        panic!("a mirror of Pascal3D+ was accepted");
+    };
+    assert!(e.to_string().contains("SYMSOL data only"), "{e}");
 }

@@ -18,6 +18,7 @@ fn config(batch_size: usize, image_size: usize, seed: u64) -> LoaderConfig {
         start_batch: 0,
         label_repeats: Vec::new(),
         in_plane_rotation: Default::default(),
+        mirror: Default::default(),
     }
 }
 

@@ -6,7 +6,7 @@
 use std::collections::BTreeMap;
 use std::path::{Path, PathBuf};
 
-use hyperpose_data::augment::InPlaneRotation;
+use hyperpose_data::augment::{InPlaneRotation, Mirror};
 use serde::{Deserialize, Serialize};
 
 use crate::embedding::EmbeddingConfig;
@@ -206,6 +206,36 @@ pub struct TrainConfig {
     /// exact label. `"none"` (the default, as in the paper): the images as stored.
     #[serde(with = "in_plane_serde", skip_serializing_if = "is_no_turn")]
     pub in_plane_rotation: InPlaneRotation,
+    /// Mirror half of the training images, their labels with them, before any in-plane turn
+    /// ([`hyperpose_data::augment::Mirror`]): `"none"`, `"light"` (across the built-in
+    /// renderer's light direction on screen, where the mirror image is exactly a render of the
+    /// mirrored label, shading included) or `"line:D"` (across the line at D degrees from the
+    /// image's x axis). SYMSOL data only: the label is mirrored with the solid's own mirror
+    /// symmetry. Why a knob: each mirrored image is a new view with an exact label, which is
+    /// what the in-plane turns gained by (docs/results.md, #44–#47), without turning the light.
+    /// `"none"` (the default, as in the paper): the images as stored.
+    #[serde(with = "mirror_serde", skip_serializing_if = "is_no_mirror")]
+    pub mirror: Mirror,
+}
+
+fn is_no_mirror(m: &Mirror) -> bool {
+    *m == Mirror::None
+}
+
+/// [`Mirror`] as its name in TOML.
+mod mirror_serde {
+    use hyperpose_data::augment::Mirror;
+    use serde::{Deserialize, Deserializer, Serializer};
+
+    pub fn serialize<S: Serializer>(m: &Mirror, s: S) -> Result<S::Ok, S::Error> {
+        s.serialize_str(&m.name())
+    }
+
+    pub fn deserialize<'de, D: Deserializer<'de>>(d: D) -> Result<Mirror, D::Error> {
+        let name = String::deserialize(d)?;
+        Mirror::from_name(&name)
+            .ok_or_else(|| serde::de::Error::custom(format!("unknown mirror `{name}`: expected {}", Mirror::NAMES)))
+    }
 }
 
 fn is_no_turn(r: &InPlaneRotation) -> bool {
@@ -271,6 +301,7 @@ impl Default for TrainConfig {
             shape_repeats: BTreeMap::new(),
             loss_queries: None,
             in_plane_rotation: InPlaneRotation::None,
+            mirror: Mirror::None,
         }
     }
 }
@@ -335,6 +366,9 @@ impl TrainConfig {
                 "in_plane_rotation = \"{}\" applies to SYMSOL data only",
                 self.in_plane_rotation.name()
             ));
+        }
+        if self.mirror != Mirror::None && self.data_format != DataFormat::Symsol {
+            return bad(format!("mirror = \"{}\" applies to SYMSOL data only", self.mirror.name()));
         }
         if self.image_size < 32 {
             return bad(format!("image_size must be at least 32 pixels, got {}", self.image_size));
@@ -536,6 +570,22 @@ mod tests {
             .unwrap_err()
             .to_string();
         assert!(e.contains("r.toml") && e.contains("SYMSOL data only"), "{e}");
+    }
+
+    #[test]
+    fn mirror_parses_validates_and_round_trips() {
+        let p = Path::new("m.toml");
+        for (name, want) in [("none", Mirror::None), ("light", Mirror::Light), ("line:20", Mirror::Line { deg: 20.0 })]
+        {
+            let cfg = TrainConfig::from_toml(&format!("mirror = \"{name}\"\n"), p).unwrap();
+            assert_eq!(cfg.mirror, want);
+            assert_eq!(TrainConfig::from_toml(&cfg.to_toml(), p).unwrap().mirror, want);
+        }
+        assert!(TrainConfig::default().to_toml().find("mirror").is_none(), "old configs stay as they were");
+        let e = TrainConfig::from_toml("mirror = \"flip\"\n", p).unwrap_err().to_string();
+        assert!(e.contains("m.toml") && e.contains("flip") && e.contains("light"), "{e}");
+        let e = TrainConfig::from_toml("data_format = \"pascal3d\"\nmirror = \"light\"\n", p).unwrap_err().to_string();
+        assert!(e.contains("m.toml") && e.contains("SYMSOL data only"), "{e}");
     }
 
     #[test]

@@ -200,6 +200,7 @@ fn open_loader(cfg: &TrainConfig, start_batch: u64) -> Result<Loader> {
             start_batch,
             label_repeats: label_repeats(cfg),
             in_plane_rotation: cfg.in_plane_rotation,
+            mirror: cfg.mirror,
         },
     )
     .map_err(|e| ModelError::Data(e.to_string()))

@@ -96,6 +96,7 @@ fn batches(n: usize) -> Vec<Batch> {
             start_batch: 0,
             label_repeats: Vec::new(),
             in_plane_rotation: Default::default(),
+            mirror: Default::default(),
         },
     )
     .unwrap();

@@ -62,6 +62,7 @@ fn cube_batch(batch_size: usize) -> hyperpose_data::Batch {
             start_batch: 0,
             label_repeats: Vec::new(),
             in_plane_rotation: Default::default(),
+            mirror: Default::default(),
         },
     )
     .unwrap()

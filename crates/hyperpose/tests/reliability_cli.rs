@@ -357,6 +357,22 @@ fn in_plane_rotation_flag_is_saved_with_the_run() {
     std::fs::remove_dir_all(root).unwrap();
 }
 
+/// `--mirror` reaches the saved config, and a bad mode is refused with the accepted ones.
+#[test]
+fn mirror_flag_is_saved_with_the_run_and_checked() {
+    let root = scratch("mirror");
+    let out = root.join("run");
+    let o = train_new(&config(&root, 2, ""), &out).args(["--mirror", "light"]).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let saved = std::fs::read_to_string(out.join("config.toml")).unwrap();
+    assert!(saved.contains("mirror = \"light\""), "{saved}");
+    let o = train_new(&config(&root, 2, ""), &root.join("bad")).args(["--mirror", "flip"]).output().unwrap();
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains("--mirror flip") && e.contains("line:DEGREES"), "{e}");
+    std::fs::remove_dir_all(root).unwrap();
+}
+
 /// `train --profile` times the parts of each iteration and prints one JSON line per region:
 /// the whole step, its phases and the fused ops inside, with call counts per iteration.
 #[test]

@@ -65,6 +65,12 @@ pub struct Args {
     /// [default: the config's, else none]
     #[arg(long, value_name = "MODE")]
     pub in_plane_rotation: Option<String>,
+    /// Mirror half of the training images and their labels, before any turn: none, light
+    /// (across the built-in renderer's light direction on screen: an exact render of the
+    /// mirrored label, shading included) or line:D (across the line at D degrees from the
+    /// image's x axis). SYMSOL data only. [default: the config's, else none]
+    #[arg(long, value_name = "MODE")]
+    pub mirror: Option<String>,
     /// Device: cpu or cuda (needs a build with `--features cuda`). [default: the config's, else cpu]
     #[arg(long)]
     pub device: Option<String>,
@@ -154,6 +160,10 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
         cfg.in_plane_rotation = hyperpose_data::augment::InPlaneRotation::from_name(m).with_context(|| {
             format!("--in-plane-rotation {m}: expected {}", hyperpose_data::augment::InPlaneRotation::NAMES)
         })?;
+    }
+    if let Some(m) = &a.mirror {
+        cfg.mirror = hyperpose_data::augment::Mirror::from_name(m)
+            .with_context(|| format!("--mirror {m}: expected {}", hyperpose_data::augment::Mirror::NAMES))?;
     }
     if let Some(d) = &a.device {
         cfg.device = d.clone();
