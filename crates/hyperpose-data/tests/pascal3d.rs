@@ -375,6 +375,7 @@ fn loader_crops_and_mixes_synthetic_images() {
         start_batch: 0,
         label_repeats: Vec::new(),
         in_plane_rotation: Default::default(),
+        mirror: Default::default(),
     };
     let source = |synthetic, real_fraction| DataSource::Pascal3d {
         path: dir.path().into(),
