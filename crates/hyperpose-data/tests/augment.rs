@@ -131,9 +131,9 @@ fn take(config: LoaderConfig, n: usize) -> Vec<hyperpose_data::Batch> {
     Loader::new(source, config).unwrap().take(n).map(Result::unwrap).collect()
 }
 
-#[test]
-fn the_loader_turns_images_and_labels_together_and_resumes() {
-    let config = |turn, start_batch| LoaderConfig {
+/// Batches of 4 at 32² from seed 2, one worker, in file order.
+fn stream_config(in_plane_rotation: InPlaneRotation, mirror: Mirror, start_batch: u64) -> LoaderConfig {
+    LoaderConfig {
         batch_size: 4,
         image_size: 32,
         seed: 2,
@@ -141,9 +141,14 @@ fn the_loader_turns_images_and_labels_together_and_resumes() {
         workers: 1,
         start_batch,
         label_repeats: Vec::new(),
-        in_plane_rotation: turn,
-        mirror: Mirror::None,
-    };
+        in_plane_rotation,
+        mirror,
+    }
+}
+
+#[test]
+fn the_loader_turns_images_and_labels_together_and_resumes() {
+    let config = |turn, start_batch| stream_config(turn, Mirror::None, start_batch);
     let plain = take(config(InPlaneRotation::None, 0), 3);
     let turned = take(config(InPlaneRotation::Uniform { max_deg: 180.0 }, 0), 3);
     let plane = 3 * 32 * 32;
@@ -254,17 +259,7 @@ fn mirror_names_parse_and_coins_are_fair_and_seeded() {
 
 #[test]
 fn the_loader_mirrors_images_and_labels_together_and_resumes() {
-    let config = |mirror, start_batch| LoaderConfig {
-        batch_size: 4,
-        image_size: 32,
-        seed: 2,
-        shuffle_buffer: 1,
-        workers: 1,
-        start_batch,
-        label_repeats: Vec::new(),
-        in_plane_rotation: InPlaneRotation::Uniform { max_deg: 60.0 },
-        mirror,
-    };
+    let config = |mirror, start_batch| stream_config(InPlaneRotation::Uniform { max_deg: 60.0 }, mirror, start_batch);
     let plain = take(config(Mirror::None, 0), 3);
     let mirrored = take(config(Mirror::Light, 0), 3);
     let plane = 3 * 32 * 32;
