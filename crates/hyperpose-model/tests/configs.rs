@@ -37,9 +37,11 @@ fn shipped_configs_parse_with_the_papers_settings() {
     assert_eq!((lite.model.backbone_width, lite.queries, lite.lr, lite.image_size), (32, 1024, 3e-4, 64));
     assert!((lite.lr * lite.head_lr_scale - 1e-4).abs() < 1e-12, "the head trains at 1e-4");
     assert_eq!(lite.in_plane_rotation, InPlaneRotation::Uniform { max_deg: 60.0 });
+    assert_eq!(lite.mirror, hyperpose_data::augment::Mirror::Light);
     // The paper's recipes train on the images as stored.
     for paper in ["symsol1-paper.toml", "symsol2-paper.toml", "pascal3d-paper.toml"] {
         assert_eq!(config(paper).in_plane_rotation, InPlaneRotation::None, "{paper}");
+        assert_eq!(config(paper).mirror, hyperpose_data::augment::Mirror::None, "{paper}");
     }
     let ipdf = config("symsol1-ipdf.toml");
     assert_eq!(ipdf.model.head, HeadConfig::Ipdf { width: 256, layers: 4 });
