@@ -624,23 +624,8 @@ impl Producer {
                     .collect::<Result<_, _>>()?
             }
         };
-        let turn = self.config.in_plane_rotation;
-        let mirror = self.config.mirror;
-        let items = if mirror != Mirror::None {
-            let seed = self.config.seed;
-            items
-                .into_par_iter()
-                .zip(positions)
-                .map(|((img, rot, label), p)| {
-                    // Loader::new admits a mirror for SYMSOL sources only, whose labels are shapes.
-                    let shape = Shape::from_label(i64::from(label))
-                        .ok_or_else(|| DataError::Config(format!("mirror: label {label} is not a SYMSOL shape")))?;
-                    let line = mirror.line_angle().filter(|_| mirror.flips(seed, p));
-                    let (img, rot) = augment::mirror_and_roll(&img, &rot, shape, line, turn.angle(seed, p));
-                    Ok((img, rot, label))
-                })
-                .collect::<Result<_, DataError>>()?
-        } else if turn == InPlaneRotation::None {
+        let (turn, mirror) = (self.config.in_plane_rotation, self.config.mirror);
+        let items = if turn == InPlaneRotation::None && mirror == Mirror::None {
             items
         } else {
             let seed = self.config.seed;
@@ -648,8 +633,9 @@ impl Producer {
                 .into_par_iter()
                 .zip(positions)
                 .map(|((img, rot, label), p)| {
-                    let angle = turn.angle(seed, p);
-                    (augment::rotate_image(&img, angle), augment::roll_label(&rot, angle), label)
+                    let line = mirror.line_angle().filter(|_| mirror.flips(seed, p));
+                    let (img, rot) = augment::mirror_and_roll(&img, &rot, line, turn.angle(seed, p));
+                    (img, rot, label)
                 })
                 .collect()
         };

@@ -198,7 +198,7 @@ fn a_mirrored_render_is_the_render_of_the_mirrored_pose() {
         let shape = Shape::ALL[k % Shape::ALL.len()];
         let img = base.render(shape, r, 64);
         let mirrored = mirror_image(&img, line);
-        let label = rotation_of(&mirror_label(&so3_grid::to_row_major(r), line, shape));
+        let label = rotation_of(&mirror_label(&so3_grid::to_row_major(r), line));
         // A proper rotation, so the renderer can draw it.
         let lm = *label.matrix();
         assert!((lm.transpose() * lm - nalgebra::Matrix3::identity()).norm() < 1e-12);
@@ -208,7 +208,7 @@ fn a_mirrored_render_is_the_render_of_the_mirrored_pose() {
         // which is exact in geometry but mirrors the light with the scene.
         let unmirrored = mae(&mirrored, &img);
         let other = 0.3;
-        let label_other = rotation_of(&mirror_label(&so3_grid::to_row_major(r), other, shape));
+        let label_other = rotation_of(&mirror_label(&so3_grid::to_row_major(r), other));
         let off_light = mae(&mirror_image(&img, other), &base.render(shape, &label_other, 64));
         eprintln!("{shape:?}: {exact:.3} (unmirrored {unmirrored:.2}, across 17° {off_light:.2})");
         assert!(exact < 3.0, "{shape:?}: {exact}");
@@ -226,12 +226,12 @@ fn mirror_then_turn_is_one_resample_of_both() {
     let rot = to_row_major_f32(&r);
     let line = LIGHT_LINE_DEG.to_radians();
     // No mirror: exactly the turn alone, image and label.
-    let (plain, plain_label) = mirror_and_roll(&img, &rot, Shape::TetX, None, 0.7);
+    let (plain, plain_label) = mirror_and_roll(&img, &rot, None, 0.7);
     assert_eq!(plain, rotate_image(&img, 0.7));
     assert_eq!(plain_label, roll_label(&rot, 0.7));
     // A quarter turn after the mirror: the label is Rz·M·R·P, the image the mirror turned.
-    let (both, label) = mirror_and_roll(&img, &rot, Shape::TetX, Some(line), FRAC_PI_2);
-    let want = camera_roll(FRAC_PI_2) * rotation_of(&mirror_label(&so3_grid::to_row_major(&r), line, Shape::TetX));
+    let (both, label) = mirror_and_roll(&img, &rot, Some(line), FRAC_PI_2);
+    let want = camera_roll(FRAC_PI_2) * rotation_of(&mirror_label(&so3_grid::to_row_major(&r), line));
     let got = rotation_of(&label.map(f64::from));
     assert!(geodesic_distance(&got, &want) < 1e-6);
     let two_steps = rotate_image(&mirror_image(&img, line), FRAC_PI_2);
@@ -272,16 +272,10 @@ fn the_loader_mirrors_images_and_labels_together_and_resumes() {
             let got = planar_to_image(&b.images[i * plane..(i + 1) * plane], 32);
             if Mirror::Light.flips(2, p) {
                 flipped += 1;
-                // The same shape and pose underneath: the plain item, turned back, then mirrored and turned.
-                let shape = Shape::from_label(i64::from(a.labels[i])).unwrap();
+                // The same pose underneath: the plain item, turned back, then mirrored and turned.
                 let plain_rot = roll_label(&a.rotations[i], -turn);
-                let (_, want) = mirror_and_roll(
-                    &image::RgbImage::new(1, 1),
-                    &plain_rot,
-                    shape,
-                    Some(LIGHT_LINE_DEG.to_radians()),
-                    turn,
-                );
+                let (_, want) =
+                    mirror_and_roll(&image::RgbImage::new(1, 1), &plain_rot, Some(LIGHT_LINE_DEG.to_radians()), turn);
                 let d =
                     geodesic_distance(&rotation_of(&b.rotations[i].map(f64::from)), &rotation_of(&want.map(f64::from)));
                 assert!(d < 1e-5, "batch {k} item {i}: {d}");
