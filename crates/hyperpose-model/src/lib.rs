@@ -13,7 +13,9 @@
 //! - [`head`]: the two heads and the hypernetwork's initialisation rule;
 //! - [`adam`]: the fused in-place Adam; [`train`]: the training loop, checkpoints and resume;
 //!   [`budget`]: runs planned to, and stopped at, a wall-clock budget;
-//! - [`density`]: the fused CPU kernel for a generated MLP over millions of rotations.
+//! - [`density`]: the fused CPU kernel for a generated MLP over millions of rotations;
+//! - [`alloc`] and [`fpenv`]: the process settings training wants (glibc's heap kept, and
+//!   subnormal floats flushed to zero).
 //!
 //! ```
 //! use candle_core::{Device, Tensor};
@@ -42,6 +44,7 @@ pub mod config;
 pub mod density;
 pub mod embedding;
 pub mod error;
+pub mod fpenv;
 pub mod head;
 pub mod ipdf_cpu;
 mod model;

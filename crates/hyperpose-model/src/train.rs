@@ -10,7 +10,14 @@
 //! the data loader started at `start_batch = k`, and the queries of image `b` from a ChaCha8
 //! generator seeded by a hash of `(seed, k, b)`. With weights, batch-norm statistics and Adam's
 //! moments in the checkpoint, a resumed run computes exactly what the uninterrupted run does
-//! (on the CPU; GPU kernels need not be deterministic).
+//! (on the CPU; GPU kernels need not be deterministic), provided both flush subnormal floats
+//! or both keep them.
+//!
+//! # Speed
+//!
+//! Call [`crate::fpenv::flush_subnormals`] and [`crate::alloc::tune_allocator`] once before
+//! training, as the `hyperpose` binary does: a sharp model's gradients are full of subnormal
+//! floats, which take a CPU step from 0.09 s to 0.15 s when kept (docs/performance.md).
 //!
 //! # Faults
 //!

@@ -6,9 +6,14 @@ mod cmd;
 
 use clap::{Parser, Subcommand};
 
+const ENV_HELP: &str =
+    "Environment:\n  HYPERPOSE_SUBNORMALS=keep   compute subnormal floats as IEEE 754 says instead of \
+flushing them to zero (the default, as TensorFlow does: a sharp model's gradients are full of \
+them, and kept they slow a CPU training step by up to 1.7x; docs/performance.md)";
+
 /// HyperPose: full probability distributions over 3D rotations from one RGB image.
 #[derive(Parser)]
-#[command(name = "hyperpose", version, about, long_about = None, propagate_version = true)]
+#[command(name = "hyperpose", version, about, long_about = None, propagate_version = true, after_help = ENV_HELP)]
 struct Cli {
     #[command(subcommand)]
     command: Command,
@@ -36,9 +41,23 @@ enum Command {
     Plot(cmd::plot::Args),
 }
 
+/// Flushes subnormals on this thread, rayon's pool and candle's workers unless
+/// `HYPERPOSE_SUBNORMALS=keep`.
+fn set_subnormals() -> anyhow::Result<()> {
+    match std::env::var("HYPERPOSE_SUBNORMALS").as_deref() {
+        Err(std::env::VarError::NotPresent) | Ok("flush") => {
+            hyperpose_model::fpenv::flush_subnormals();
+            Ok(())
+        }
+        Ok("keep") => Ok(()),
+        Ok(other) => anyhow::bail!("HYPERPOSE_SUBNORMALS={other}: expected keep or flush"),
+        Err(e) => anyhow::bail!("HYPERPOSE_SUBNORMALS: {e}"),
+    }
+}
+
 fn main() {
     let cli = Cli::parse();
-    let result = match cli.command {
+    let result = set_subnormals().and_then(|()| match cli.command {
         Command::Demo(args) => cmd::demo::run(args),
         Command::Grid(args) => cmd::grid::run(args),
         Command::Train(args) => cmd::train::run(args),
@@ -48,7 +67,7 @@ fn main() {
         Command::Eval(args) => cmd::eval::run(args),
         Command::Predict(args) => cmd::predict::run(args),
         Command::Plot(args) => cmd::plot::run(args),
-    };
+    });
     if let Err(err) = result {
         eprintln!("error: {err:#}");
         std::process::exit(1);

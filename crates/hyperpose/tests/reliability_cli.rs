@@ -396,3 +396,30 @@ fn train_profile_prints_the_regions_of_each_step() {
     assert!(region("step.backward")["seconds"].as_f64().unwrap() <= step);
     let _ = std::fs::remove_dir_all(&root);
 }
+
+/// Subnormal floats are flushed to zero unless `HYPERPOSE_SUBNORMALS=keep`; `run.json` says
+/// which, and a value that is neither is refused before anything is written.
+#[test]
+fn subnormals_are_flushed_unless_kept_and_run_json_says_so() {
+    let root = scratch("subnormals");
+    let cfg = config(&root, 2, "");
+    let flushed = |out: &str| {
+        let info: serde_json::Value =
+            serde_json::from_slice(&std::fs::read(root.join(out).join("run.json")).unwrap()).unwrap();
+        info["invocations"][0]["subnormals_flushed"].as_bool().unwrap()
+    };
+    let o = train_new(&cfg, &root.join("default")).output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    let o = train_new(&cfg, &root.join("keep")).env("HYPERPOSE_SUBNORMALS", "keep").output().unwrap();
+    assert!(o.status.success(), "{}", stderr(&o));
+    assert!(!flushed("keep"), "keep computes IEEE subnormals");
+    if cfg!(any(target_arch = "x86_64", target_arch = "aarch64")) {
+        assert!(flushed("default"), "the default flushes");
+    }
+    let o = train_new(&cfg, &root.join("bad")).env("HYPERPOSE_SUBNORMALS", "kep").output().unwrap();
+    assert!(!o.status.success());
+    let e = stderr(&o);
+    assert!(e.contains("HYPERPOSE_SUBNORMALS=kep") && e.contains("keep or flush"), "{e}");
+    assert!(!root.join("bad").exists(), "nothing written for a refused value");
+    std::fs::remove_dir_all(root).unwrap();
+}

@@ -273,8 +273,9 @@ fn read_run_info(run_dir: &std::path::Path) -> anyhow::Result<serde_json::Value>
     })
 }
 
-/// Appends this process's command line, the HyperPose and candle versions and the time to
-/// `RUN_DIR/run.json` (created with the folder), atomically.
+/// Appends this process's command line, the HyperPose and candle versions, the time and
+/// whether subnormal floats were flushed (`HYPERPOSE_SUBNORMALS`) to `RUN_DIR/run.json`
+/// (created with the folder), atomically.
 pub fn record_invocation(run_dir: &std::path::Path) -> anyhow::Result<()> {
     std::fs::create_dir_all(run_dir).with_context(|| format!("cannot create {}", run_dir.display()))?;
     let path = run_dir.join(RUN_INFO_FILE);
@@ -287,6 +288,7 @@ pub fn record_invocation(run_dir: &std::path::Path) -> anyhow::Result<()> {
         "candle_version": "0.11",
         "os": std::env::consts::OS,
         "arch": std::env::consts::ARCH,
+        "subnormals_flushed": hyperpose_model::fpenv::flushing(),
         "unix_time": unix,
     });
     match info.get_mut("invocations").and_then(|v| v.as_array_mut()) {
