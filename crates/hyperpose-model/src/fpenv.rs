@@ -83,26 +83,20 @@ pub fn flushing() -> bool {
 /// for the rest of the process, which is why the library never calls it on its own: the
 /// binary does, unless `HYPERPOSE_SUBNORMALS=keep` is set.
 pub fn flush_subnormals() -> bool {
-    use std::sync::atomic::{AtomicBool, Ordering};
     let here = flush_this_thread() && flushing();
     let pool = rayon::broadcast(|_| flush_this_thread() && flushing());
-    // candle runs its element-wise ops on these threads, which no rayon pool reaches; the
-    // caller takes part as the last worker.
-    let candle = AtomicBool::new(true);
-    candle_core::utils::barrier_pool().execute(|_| {
-        if !(flush_this_thread() && flushing()) {
-            candle.store(false, Ordering::Relaxed);
-        }
-    });
-    here && pool.into_iter().all(|ok| ok) && candle.into_inner()
+    // candle runs its element-wise ops on these threads, which no rayon pool reaches.
+    let candle = on_candle_workers(|| flush_this_thread() && flushing());
+    here && pool.into_iter().all(|ok| ok) && candle
 }
 
-/// Whether every thread of candle's barrier pool flushes subnormals (tests).
-pub fn barrier_pool_flushing() -> bool {
+/// Runs `f` on every thread of candle's barrier pool (the caller takes part as the last
+/// worker); whether it returned true on all of them.
+fn on_candle_workers(f: impl Fn() -> bool + Sync) -> bool {
     use std::sync::atomic::{AtomicBool, Ordering};
     let all = AtomicBool::new(true);
     candle_core::utils::barrier_pool().execute(|_| {
-        if !flushing() {
+        if !f() {
             all.store(false, Ordering::Relaxed);
         }
     });
@@ -124,7 +118,7 @@ mod tests {
         if cfg!(any(target_arch = "x86_64", target_arch = "aarch64")) {
             assert!(all);
             assert_eq!(after, [true, true]);
-            assert!(pool.install(barrier_pool_flushing), "candle's workers flush too");
+            assert!(pool.install(|| on_candle_workers(flushing)), "candle's workers flush too");
             // DAZ: a subnormal input reads as zero, so x + x is zero, not 2x.
             let doubled: Vec<f32> = pool.broadcast(|_| {
                 let x = std::hint::black_box(f32::from_bits(1));
