@@ -52,7 +52,7 @@ pub enum InPlaneRotation {
     /// An angle uniform in `[−max_deg, max_deg)` degrees (the whole circle at 180), resampled
     /// bilinearly. Why a limit: the renderer's light is fixed in the world, so a turned
     /// image is lit from a turned direction, and small turns keep the shading close to the
-    /// test images' (docs/results.md, #44–#45).
+    /// test images' (docs/experiments.md, #44–#45).
     Uniform {
         /// The largest turn either way, in degrees: more than 0, at most 180.
         max_deg: f64,

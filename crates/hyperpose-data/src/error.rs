@@ -10,17 +10,24 @@ pub struct Location {
     pub path: PathBuf,
     /// The 0-based record index inside the file, for record-structured files.
     pub record: Option<u64>,
+    /// The 1-based line number, for line-structured files (`annotations.jsonl`).
+    pub line: Option<u64>,
 }
 
 impl Location {
     /// A whole file.
     pub fn file(path: impl Into<PathBuf>) -> Location {
-        Location { path: path.into(), record: None }
+        Location { path: path.into(), record: None, line: None }
     }
 
     /// One record of a file.
     pub fn record(path: impl Into<PathBuf>, record: u64) -> Location {
-        Location { path: path.into(), record: Some(record) }
+        Location { path: path.into(), record: Some(record), line: None }
+    }
+
+    /// One line (1-based) of a text file.
+    pub fn line(path: impl Into<PathBuf>, line: u64) -> Location {
+        Location { path: path.into(), record: None, line: Some(line) }
     }
 }
 
@@ -29,6 +36,9 @@ impl fmt::Display for Location {
         write!(f, "{}", self.path.display())?;
         if let Some(r) = self.record {
             write!(f, ": record {r}")?;
+        }
+        if let Some(l) = self.line {
+            write!(f, ": line {l}")?;
         }
         Ok(())
     }
@@ -121,21 +131,8 @@ impl DataError {
     }
 }
 
-/// Write `bytes` to `path` atomically: a sibling temporary file (created with the usual
-/// permissions, unlike `tempfile`'s private 0600 files) is written, synced and renamed.
+/// Write `bytes` to `path` atomically ([`hyperpose_io::write_atomic`]: a sibling temporary
+/// file, fsynced and renamed), naming `path` in the error.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
-    use std::io::Write;
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    let tmp = path.with_file_name(format!(".{name}.tmp-{}", std::process::id()));
-    let result = (|| {
-        let mut f = std::fs::File::create(&tmp)?;
-        f.write_all(bytes)?;
-        f.sync_all()?;
-        std::fs::rename(&tmp, path)
-    })();
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(DataError::io(path, e));
-    }
-    Ok(())
+    hyperpose_io::write_atomic(path, bytes).map_err(|e| DataError::io(path, e))
 }

@@ -6,9 +6,16 @@
 //!   of the TFDS layout for synthetic renders.
 //! - [`pascal3d`]: Pascal3D+ 1.1 annotations (MATLAB `.mat`), the common train/test split,
 //!   box crops, and RenderForCNN synthetic images.
+//! - [`folder`]: the plain folder format for your own objects (`annotations.jsonl`, optional
+//!   `objects.json` with symmetries), and its writer for synthetic renders.
+//! - [`bop`]: the BOP benchmark format (T-LESS, LM-O, YCB-V, …): scenes, `visib_fract`
+//!   filtering, `models_info.json` symmetries.
+//! - [`objects`]: what the boxed formats share: the annotated instance, the box crop, symmetry
+//!   specifications, paths that must stay inside the dataset.
 //! - [`render`]: the synthetic SYMSOL renderer.
 //! - [`augment`]: in-plane rotation of training images, their labels turned with them.
-//! - [`loader`]: seeded, shuffled, resumable batching on worker threads into [`Batch`]es.
+//! - [`loader`]: seeded, shuffled, resumable batching on worker threads into [`Batch`]es, for
+//!   every [`DataSource`], and [`open_samples`], one evaluation pass over any of them.
 //!
 //! Every reader streams (a split is never held in memory) and every bad input — a corrupt or
 //! truncated record, a missing split, an image that does not decode, a matrix that is not a
@@ -30,17 +37,20 @@
 //! ```
 
 pub mod augment;
+pub mod bop;
 pub mod error;
 pub mod example;
+pub mod folder;
 pub mod loader;
 pub mod npy;
+pub mod objects;
 pub mod pascal3d;
 pub mod render;
 pub mod symsol;
 pub mod tfrecord;
 
 pub use error::{DataError, Location};
-pub use loader::{open_examples, DataSource, Loader, LoaderConfig};
+pub use loader::{open_examples, open_samples, DataSource, Loader, LoaderConfig, Sample};
 
 use nalgebra::Rotation3;
 

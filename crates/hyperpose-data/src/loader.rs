@@ -39,6 +39,7 @@ use rayon::prelude::*;
 
 use crate::augment::{self, InPlaneRotation, Mirror};
 use crate::error::{DataError, Location};
+use crate::objects::ObjectInstance;
 use crate::pascal3d::{self, Annotation, SyntheticImage};
 use crate::symsol::{self, check_rotation, decode_image};
 use crate::tfrecord::{self, RecordReader};
@@ -77,6 +78,46 @@ pub enum DataSource {
         /// Fraction of real images when `synthetic` is given (IPDF: 0.25).
         real_fraction: f32,
     },
+    /// A folder dataset of your own objects ([`crate::folder`]).
+    Folder {
+        /// The folder with `annotations.jsonl`.
+        path: PathBuf,
+        /// Split.
+        split: Split,
+        /// Object names to keep (empty: all).
+        objects: Vec<String>,
+    },
+    /// A BOP dataset ([`crate::bop`]).
+    Bop {
+        /// The dataset folder (with `models/` and split folders) or a split folder.
+        path: PathBuf,
+        /// The split folder's name (`test`, `train_pbr`, …, or `train`/`test`: see
+        /// [`crate::bop::find_split`]).
+        split: String,
+        /// Object ids to keep (empty: all).
+        objects: Vec<u32>,
+        /// Keep instances with at least this visible fraction (BOP's `visib_fract`; 0.1).
+        min_visib_fract: f64,
+    },
+}
+
+impl DataSource {
+    /// The source's kind, for messages: `synthetic`, `symsol`, `pascal3d`, `folder` or `bop`.
+    pub fn kind(&self) -> &'static str {
+        match self {
+            DataSource::Synthetic { .. } => "synthetic",
+            DataSource::Symsol { .. } => "symsol",
+            DataSource::Pascal3d { .. } => "pascal3d",
+            DataSource::Folder { .. } => "folder",
+            DataSource::Bop { .. } => "bop",
+        }
+    }
+
+    /// Whether the source is SYMSOL (rendered or read), whose solids' mirror symmetries are
+    /// known, so that mirror augmentation can be applied.
+    pub fn is_symsol(&self) -> bool {
+        matches!(self, DataSource::Synthetic { .. } | DataSource::Symsol { .. })
+    }
 }
 
 /// Loader settings.
@@ -404,6 +445,70 @@ impl Index for SyntheticIndex {
     }
 }
 
+/// Boxed object instances (folder and BOP datasets); labels are indices into the dataset's
+/// sorted object list.
+struct ObjectsIndex {
+    items: Vec<ObjectInstance>,
+    labels: Vec<u8>,
+}
+
+impl ObjectsIndex {
+    /// `all` lists every object of the dataset (sorted), so a label does not depend on the
+    /// selection.
+    fn new(items: Vec<ObjectInstance>, all: &[String], dataset: &Path) -> Result<ObjectsIndex, DataError> {
+        if all.len() > 256 {
+            return Err(DataError::Config(format!(
+                "{}: {} objects; HyperPose labels at most 256 (select some with --objects)",
+                dataset.display(),
+                all.len()
+            )));
+        }
+        let labels = items
+            .iter()
+            .map(|i| all.iter().position(|n| *n == i.object).map(|p| p as u8))
+            .collect::<Option<Vec<u8>>>()
+            .ok_or_else(|| DataError::Config(format!("{}: an instance's object is not listed", dataset.display())))?;
+        Ok(ObjectsIndex { items, labels })
+    }
+}
+
+impl Index for ObjectsIndex {
+    fn len(&self) -> usize {
+        self.items.len()
+    }
+
+    fn load(&self, i: usize, size: u32) -> Result<Item, DataError> {
+        let inst = &self.items[i];
+        Ok((inst.load(size)?, so3_grid::to_row_major_f32(&inst.rotation), self.labels[i]))
+    }
+
+    fn label(&self, i: usize) -> u8 {
+        self.labels[i]
+    }
+}
+
+/// Instances of a source and every object name of its dataset (sorted).
+pub type Instances = (Vec<ObjectInstance>, Vec<String>);
+
+/// The instances of a folder or BOP source and every object name of its dataset (sorted, so a
+/// name's index is its label whatever the selection); `None` for other sources.
+pub fn object_instances(source: &DataSource) -> Result<Option<Instances>, DataError> {
+    Ok(match source {
+        DataSource::Folder { path, split, objects } => Some(crate::folder::index(path, *split, objects)?),
+        DataSource::Bop { path, split, objects, min_visib_fract } => {
+            let options = crate::bop::BopOptions {
+                objects: objects.clone(),
+                min_visib_fract: *min_visib_fract,
+                ..crate::bop::BopOptions::default()
+            };
+            let index = crate::bop::index(path, split, &options)?;
+            let names = index.groups.keys().map(|&id| crate::bop::object_name(id)).collect();
+            Some((index.object_instances(), names))
+        }
+        _ => None,
+    })
+}
+
 /// A seeded endless stream over an index: item `p` → index entry.
 struct Stream {
     len: usize,
@@ -541,6 +646,14 @@ fn build_plan(source: &DataSource, config: &LoaderConfig) -> Result<Plan, DataEr
                 }
             }
         }
+        DataSource::Folder { path, .. } | DataSource::Bop { path, .. } => {
+            let (items, all) = object_instances(source)?.expect("a folder or BOP source");
+            let index = ObjectsIndex::new(items, &all, path)?;
+            nonempty(index.len(), &path.display().to_string())?;
+            let index = repeated(Arc::new(index));
+            let stream = stream(index.len(), 0);
+            Plan::Indexed { index, stream }
+        }
     })
 }
 
@@ -652,10 +765,12 @@ impl Loader {
         if config.image_size == 0 || config.image_size > 8192 {
             return Err(DataError::Config(format!("image_size {} is not in 1..=8192", config.image_size)));
         }
-        if config.mirror != Mirror::None && matches!(source, DataSource::Pascal3d { .. }) {
+        if config.mirror != Mirror::None && !source.is_symsol() {
             return Err(DataError::Config(format!(
-                "mirror = \"{}\" applies to SYMSOL data only: a Pascal3D+ label's mirror needs the class's own symmetry plane",
-                config.mirror.name()
+                "mirror = \"{}\" applies to SYMSOL data only: mirroring a {} image needs each object's own mirror \
+                 symmetry, which the dataset does not give",
+                config.mirror.name(),
+                source.kind()
             )));
         }
         let plan = build_plan(&source, &config)?;
@@ -730,8 +845,98 @@ pub fn open_examples(
         DataSource::Synthetic { .. } => Err(DataError::Config(
             "a synthetic source has no fixed examples; write a test split with `hyperpose render` and read that".into(),
         )),
-        DataSource::Pascal3d { .. } => Err(DataError::Config(
-            "Pascal3D+ objects are not SYMSOL examples; use pascal3d::annotations and pascal3d::load_crop".into(),
+        DataSource::Pascal3d { .. } | DataSource::Folder { .. } | DataSource::Bop { .. } => Err(DataError::Config(
+            format!("{} objects are not SYMSOL examples; use open_samples, which reads every source", source.kind()),
         )),
     }
 }
+
+/// One evaluation item of any source: the image as the model sees it, the rotation and its
+/// equivalents, and where it came from. What `eval`, `data list` and the Python package read.
+#[derive(Debug, Clone)]
+pub struct Sample {
+    /// The class, shape or object name (the report's column).
+    pub class: String,
+    /// The image as the model sees it: a boxed object cropped as training crops it, a SYMSOL
+    /// image as stored; `size`×`size` when [`open_samples`] was given a size.
+    pub image: RgbImage,
+    /// The annotated rotation (object to camera).
+    pub rotation: nalgebra::Rotation3<f64>,
+    /// Every equivalent rotation, `rotation` first.
+    pub equivalent: Vec<nalgebra::Rotation3<f64>>,
+    /// The image file, for sources with one file per image.
+    pub image_path: Option<PathBuf>,
+    /// The object's box in pixel edges (`[x0, y0, x1, y1]`), for boxed sources.
+    pub bbox: Option<[f64; 4]>,
+}
+
+/// The examples of `source` for evaluation, in file order, with how many there are when the
+/// source knows it without reading images. Boxed objects (Pascal3D+, folder, BOP) are cropped
+/// and resized to `size` exactly as the training loader does; SYMSOL images are resized to
+/// `size` when it is given. Pascal3D+'s test split is the common protocol's (VOC val, easy
+/// objects only; [`pascal3d::annotations`]).
+pub fn open_samples(source: &DataSource, size: Option<u32>) -> Result<(SampleIter, Option<usize>), DataError> {
+    let fit = move |img: RgbImage| match size {
+        Some(s) => resize(img, s),
+        None => img,
+    };
+    match source {
+        DataSource::Symsol { .. } | DataSource::Synthetic { .. } => {
+            let it = open_examples(source)?.map(move |r| {
+                r.map(|ex| Sample {
+                    class: ex.shape.name().to_string(),
+                    image: fit(ex.image),
+                    rotation: ex.rotation,
+                    equivalent: ex.equivalent,
+                    image_path: None,
+                    bbox: None,
+                })
+            });
+            Ok((Box::new(it), None))
+        }
+        DataSource::Pascal3d { path, split, classes, .. } => {
+            let anns = pascal3d::annotations(path, *split, classes)?;
+            let n = anns.len();
+            let it = anns.into_iter().map(move |a| {
+                let b = a.object.bbox;
+                let image = match size {
+                    Some(s) => pascal3d::load_crop(&a, s)?,
+                    // As annotated: Pascal3D+'s boxes refer to the stored pixels.
+                    None => pascal3d::load_stored_image(&a.image)?,
+                };
+                Ok(Sample {
+                    class: a.class,
+                    image,
+                    rotation: a.rotation,
+                    equivalent: vec![a.rotation],
+                    image_path: Some(a.image),
+                    bbox: Some([b[0] - 1.0, b[1] - 1.0, b[2], b[3]]),
+                })
+            });
+            Ok((Box::new(it), Some(n)))
+        }
+        DataSource::Folder { .. } | DataSource::Bop { .. } => {
+            let (items, _) = object_instances(source)?.expect("a folder or BOP source");
+            let n = items.len();
+            let it = items.into_iter().map(move |inst| {
+                let image = match size {
+                    Some(s) => inst.load(s)?,
+                    None => pascal3d::load_image(&inst.image)?,
+                };
+                let equivalent = inst.equivalent();
+                Ok(Sample {
+                    class: inst.object,
+                    image,
+                    rotation: inst.rotation,
+                    equivalent,
+                    image_path: Some(inst.image),
+                    bbox: inst.bbox,
+                })
+            });
+            Ok((Box::new(it), Some(n)))
+        }
+    }
+}
+
+/// What [`open_samples`] yields.
+pub type SampleIter = Box<dyn Iterator<Item = Result<Sample, DataError>> + Send>;

@@ -89,11 +89,66 @@ pub fn check_rotation(m: &[f64; 9], at: &Location) -> Result<Rotation3<f64>, Dat
     Ok(Rotation3::from_matrix_unchecked(m))
 }
 
-/// Decode an encoded image to RGB8, naming `at` if it does not decode.
+/// Decode an encoded image (PNG or JPEG) to RGB8, naming `at` if it does not decode.
+///
+/// - The EXIF orientation (JPEG, or a PNG's `eXIf` chunk) is applied, so a photograph taken
+///   in portrait comes out upright, as image viewers show it; an unreadable EXIF block is
+///   ignored (the image is used as stored). [`decode_image_as_stored`] skips this step.
+/// - Greyscale is repeated into the three channels; 16-bit samples become 8-bit by the `image`
+///   crate's rounding (`(v + 128) / 257`).
+/// - An alpha channel is composited onto white (SYMSOL is rendered on white), not dropped, so
+///   transparent pixels read as background.
+/// - Images whose decoded pixels would exceed the `image` crate's default 512 MiB allocation
+///   limit are refused rather than allocated.
 pub fn decode_image(bytes: &[u8], at: &Location) -> Result<image::RgbImage, DataError> {
-    image::load_from_memory(bytes)
-        .map(|img| img.into_rgb8())
-        .map_err(|e| DataError::Image { at: at.clone(), detail: e.to_string() })
+    decode(bytes, at, true)
+}
+
+/// [`decode_image`] without the EXIF orientation: the pixels in the order the file stores them,
+/// as MATLAB's `imread`, TensorFlow's `decode_jpeg` and Pillow's `Image.open` read them. For
+/// annotations made in that frame (Pascal3D+'s boxes and viewpoints).
+pub fn decode_image_as_stored(bytes: &[u8], at: &Location) -> Result<image::RgbImage, DataError> {
+    decode(bytes, at, false)
+}
+
+fn decode(bytes: &[u8], at: &Location, orient: bool) -> Result<image::RgbImage, DataError> {
+    use image::ImageDecoder;
+    let err = |e: image::ImageError| DataError::Image { at: at.clone(), detail: one_line(&e.to_string()) };
+    let reader = image::ImageReader::new(std::io::Cursor::new(bytes))
+        .with_guessed_format()
+        .map_err(|e| DataError::Image { at: at.clone(), detail: one_line(&e.to_string()) })?;
+    let mut decoder = reader.into_decoder().map_err(err)?;
+    image::Limits::default().reserve(decoder.total_bytes()).map_err(err)?;
+    let orientation = match orient {
+        true => decoder.orientation().unwrap_or(image::metadata::Orientation::NoTransforms),
+        false => image::metadata::Orientation::NoTransforms,
+    };
+    let mut img = image::DynamicImage::from_decoder(decoder).map_err(err)?;
+    img.apply_orientation(orientation);
+    Ok(if img.color().has_alpha() { composite_on_white(&img) } else { img.into_rgb8() })
+}
+
+/// `img` (with alpha) over a white background, computed at 16 bits and rounded to 8 as the
+/// `image` crate converts 16-bit samples.
+fn composite_on_white(img: &image::DynamicImage) -> image::RgbImage {
+    let rgba = img.to_rgba16();
+    let (w, h) = rgba.dimensions();
+    let over = |c: u16, a: u16| -> u16 {
+        let (c, a) = (u32::from(c), u32::from(a));
+        ((c * a + 65535 * (65535 - a) + 32767) / 65535) as u16
+    };
+    let rgb = image::ImageBuffer::<image::Rgb<u16>, Vec<u16>>::from_fn(w, h, |x, y| {
+        let [r, g, b, a] = rgba.get_pixel(x, y).0;
+        image::Rgb([over(r, a), over(g, a), over(b, a)])
+    });
+    image::DynamicImage::ImageRgb16(rgb).into_rgb8()
+}
+
+/// A decoder's message on one line: control characters become spaces, only the first line
+/// is kept.
+fn one_line(msg: &str) -> String {
+    let first = msg.lines().map(str::trim).find(|l| !l.is_empty()).unwrap_or("unknown error");
+    first.chars().map(|c| if c.is_control() { ' ' } else { c }).collect()
 }
 
 impl RawExample {
@@ -190,6 +245,9 @@ pub fn list_record(example: &Example) -> Value {
     let rotation = so3_grid::to_row_major(&example.rotation);
     let sum: f64 = example.equivalent.iter().map(|r| r.matrix().sum()).sum();
     json!({
+        "object": example.shape.name(),
+        "image": Value::Null,
+        "bbox": Value::Null,
         "label": example.shape.label(),
         "shape": example.shape.name(),
         "rotation": rotation,
@@ -720,6 +778,19 @@ pub struct WriteSpec {
     pub progress: bool,
 }
 
+impl WriteSpec {
+    /// Refuses a spec that would write nothing useful: no shapes, or images of side 0.
+    pub fn validate(&self) -> Result<(), DataError> {
+        if self.shapes.is_empty() {
+            return Err(DataError::Config("no shapes to render".into()));
+        }
+        if self.size == 0 {
+            return Err(DataError::Config("image size must be positive".into()));
+        }
+        Ok(())
+    }
+}
+
 /// What [`write_tfds`] wrote.
 #[derive(Debug, Clone)]
 pub struct WriteSummary {
@@ -787,7 +858,7 @@ pub fn dataset_info_json(splits: &[(String, Vec<u64>, u64)]) -> Value {
 }
 
 /// A progress reporter: an indicatif bar on a terminal, a line per ~10 % otherwise.
-struct Progress {
+pub(crate) struct Progress {
     bar: Option<indicatif::ProgressBar>,
     total: u64,
     done: std::sync::atomic::AtomicU64,
@@ -795,7 +866,7 @@ struct Progress {
 }
 
 impl Progress {
-    fn new(total: u64, enabled: bool) -> Progress {
+    pub(crate) fn new(total: u64, enabled: bool) -> Progress {
         use std::io::IsTerminal;
         let terminal = std::io::stderr().is_terminal();
         let bar = (enabled && terminal).then(|| {
@@ -811,7 +882,7 @@ impl Progress {
         Progress { bar, total, done: 0.into(), plain: enabled && !terminal }
     }
 
-    fn add(&self, n: u64) {
+    pub(crate) fn add(&self, n: u64) {
         let before = self.done.fetch_add(n, std::sync::atomic::Ordering::Relaxed);
         let after = before + n;
         if let Some(b) = &self.bar {
@@ -824,11 +895,24 @@ impl Progress {
         }
     }
 
-    fn finish(&self) {
+    pub(crate) fn finish(&self) {
         if let Some(b) = &self.bar {
             b.finish();
         }
     }
+}
+
+/// The `(shape, index)` pairs of one split in the order [`write_tfds`] writes them (a seeded
+/// shuffle, as TFDS shuffles), which is also the order a reader of the folder sees them in;
+/// [`crate::folder::write_folder`] writes its lines in the same order.
+pub fn split_items(spec: &WriteSpec, per_shape: usize, offset: u64) -> Vec<(Shape, u64)> {
+    use rand::seq::SliceRandom;
+    use rand::SeedableRng;
+    let mut items: Vec<(Shape, u64)> =
+        (0..per_shape as u64).flat_map(|i| spec.shapes.iter().map(move |&s| (s, offset + i))).collect();
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(spec.seed ^ offset ^ 0x5348_4152_4453);
+    items.shuffle(&mut rng);
+    items
 }
 
 /// Write a TFDS `symmetric_solids/1.0.0/` folder under `out` with examples from `generate`
@@ -840,16 +924,9 @@ pub fn write_tfds<G>(out: &Path, spec: &WriteSpec, generate: G) -> Result<WriteS
 where
     G: Fn(Shape, u64, u64, u32) -> Example + Sync,
 {
-    use rand::seq::SliceRandom;
-    use rand::SeedableRng;
     use rayon::prelude::*;
 
-    if spec.shapes.is_empty() {
-        return Err(DataError::Config("no shapes to render".into()));
-    }
-    if spec.size == 0 {
-        return Err(DataError::Config("image size must be positive".into()));
-    }
+    spec.validate()?;
     let parent = out.join(DATASET_NAME);
     let final_dir = parent.join(VERSION);
     if final_dir.exists() {
@@ -875,10 +952,7 @@ where
         if per_shape == 0 {
             continue;
         }
-        let mut items: Vec<(Shape, u64)> =
-            (0..per_shape as u64).flat_map(|i| spec.shapes.iter().map(move |&s| (s, offset + i))).collect();
-        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(spec.seed ^ offset ^ 0x5348_4152_4453);
-        items.shuffle(&mut rng);
+        let items = split_items(spec, per_shape, offset);
         let n_shards = items.len().div_ceil(EXAMPLES_PER_SHARD).max(1);
         let per_shard = items.len().div_ceil(n_shards).max(1);
         let mut lengths = Vec::new();

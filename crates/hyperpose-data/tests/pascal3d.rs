@@ -402,3 +402,240 @@ fn loader_crops_and_mixes_synthetic_images() {
         .collect();
     assert_eq!(again, mixed[5..8]);
 }
+
+// ---- files written by other writers: scipy.io.savemat (tests/fixtures/make_scipy_mat.py) ----
+
+fn fixture(name: &str) -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("tests/fixtures").join(name)
+}
+
+/// R = Rz(θ)·Rx(e − π/2)·Rz(−a), written out here independently of the crate.
+fn ipdf_rotation(a: f64, e: f64, t: f64) -> nalgebra::Matrix3<f64> {
+    let rz = |x: f64| Rotation3::from_axis_angle(&Vector3::z_axis(), x).into_inner();
+    let rx = |x: f64| Rotation3::from_axis_angle(&Vector3::x_axis(), x).into_inner();
+    rz(t.to_radians()) * rx(e.to_radians() - std::f64::consts::FRAC_PI_2) * rz(-a.to_radians())
+}
+
+/// `bytes` with its 116-byte header text replaced by `text`, padded with spaces.
+fn with_header_text(bytes: &[u8], text: &str) -> Vec<u8> {
+    let mut out = bytes.to_vec();
+    let mut t = text.as_bytes().to_vec();
+    t.resize(116, b' ');
+    out[..116].copy_from_slice(&t);
+    out
+}
+
+#[test]
+fn scipy_savemat_files_are_read() {
+    for name in ["scipy_compressed.mat", "scipy_uncompressed.mat"] {
+        let path = fixture(name);
+        let bytes = std::fs::read(&path).unwrap();
+        // These are scipy's headers, without MATLAB's comma after `MAT-file`.
+        assert!(bytes.starts_with(b"MATLAB 5.0 MAT-file Platform: posix, Created on: "), "{name}");
+        let rec = pascal3d::read_mat(&path).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(rec.filename.as_deref(), Some("2008_000123.jpg"), "{name}");
+        assert_eq!(rec.objects.len(), 2, "{name}");
+        let car = &rec.objects[0];
+        assert_eq!(car.class, "car");
+        assert_eq!(car.bbox, [48.0, 95.0, 452.0, 311.0]);
+        // truncated 0.0 (double), occluded uint8 1, difficult logical false.
+        assert!(!car.truncated && car.occluded && !car.difficult, "{name}: {car:?}");
+        assert_eq!((car.azimuth, car.elevation, car.theta, car.distance), (123.5, 12.25, -4.5, 5.75));
+        // The person has an empty viewpoint, as Pascal3D+ stores classes outside the 12.
+        let person = &rec.objects[1];
+        assert_eq!((person.class.as_str(), person.bbox, person.distance), ("person", [1.0, 2.0, 30.0, 40.0], 0.0));
+        assert!(person.truncated);
+
+        // Through the split: the car (not easy: occluded) trains, with the IPDF rotation.
+        let dir = tempfile::tempdir().unwrap();
+        let root = dir.path();
+        let w = |p: &str, s: &[u8]| {
+            let p = root.join(p);
+            std::fs::create_dir_all(p.parent().unwrap()).unwrap();
+            std::fs::write(p, s).unwrap();
+        };
+        w("Image_sets/car_imagenet_train.txt", b"");
+        w("Image_sets/car_imagenet_val.txt", b"");
+        w("PASCAL/VOCdevkit/VOC2012/ImageSets/Main/car_train.txt", b"2008_000123  1\n");
+        w("Annotations/car_pascal/2008_000123.mat", &bytes);
+        let train = pascal3d::annotations(root, Split::Train, &["car".to_string()]).unwrap();
+        assert_eq!(train.len(), 1, "{name}");
+        let a = &train[0];
+        assert!(a.image.ends_with("Images/car_pascal/2008_000123.jpg"));
+        assert!(!a.easy);
+        let want = ipdf_rotation(123.5, 12.25, -4.5);
+        assert!((a.rotation.matrix() - want).abs().max() < 1e-12, "{name}: {} vs {want}", a.rotation.matrix());
+    }
+}
+
+#[test]
+fn any_level5_header_text_is_accepted() {
+    let scipy = std::fs::read(fixture("scipy_compressed.mat")).unwrap();
+    for text in [
+        "MATLAB 5.0 MAT-file, written by Octave 8.4.0, 2024-01-01 00:00:00 UTC",
+        "MATLAB 5.0 MAT-file, Platform: GLNXA64, Created on: Mon Jan  1 00:00:00 2024",
+        "MATLAB 5.0 MAT-file",
+        "MATLAB 5.0 MAT-file Platform: nt, Created on: Mon Jan  1 00:00:00 2024 HDF5 schema 1.00 .",
+    ] {
+        let rec = parse_mat(&with_header_text(&scipy, text), Path::new("octave.mat")).unwrap_or_else(|e| panic!("{e}"));
+        assert_eq!(rec.objects[0].class, "car", "{text}");
+        assert_eq!(rec.objects[0].azimuth, 123.5, "{text}");
+    }
+    // A null-padded header text (as scipy itself pads) is fine too: the fixture is one.
+    assert!(scipy[..116].ends_with(&[0, 0, 0]));
+    for (text, want) in [
+        ("MATLAB 7.3 MAT-file, Platform: GLNXA64, Created on: Mon Jan  1 00:00:00 2024 HDF5 schema 1.00 .", "7.3"),
+        ("MATLAB 4.0 MAT-file, Platform: posix", "does not start with 'MATLAB 5.0 MAT-file'"),
+        ("MATLAB 5.0 MAT-fil", "does not start with 'MATLAB 5.0 MAT-file'"),
+        ("", "does not start with 'MATLAB 5.0 MAT-file'"),
+    ] {
+        let msg = parse_mat(&with_header_text(&scipy, text), Path::new("other.mat")).unwrap_err().to_string();
+        assert!(msg.starts_with("other.mat: ") && msg.contains(want), "{text}: {msg}");
+        assert!(!msg.contains('\n'), "{msg:?}");
+    }
+}
+
+/// Every error is one line naming the file, without colour codes or paths into the registry.
+fn assert_one_line(err: &DataError, file: &str, what: &str) -> String {
+    let msg = err.to_string();
+    assert!(!msg.contains('\n'), "{what}: {msg:?}");
+    assert!(!msg.contains('\x1b'), "{what}: {msg:?}");
+    assert!(!msg.contains(".cargo") && !msg.contains("registry") && !msg.contains(".rs:"), "{what}: {msg:?}");
+    assert!(msg.contains(file), "{what}: {msg:?}");
+    msg
+}
+
+#[test]
+fn corrupt_mat_files_are_one_line_errors() {
+    let scipy = std::fs::read(fixture("scipy_uncompressed.mat")).unwrap();
+    let compressed = std::fs::read(fixture("scipy_compressed.mat")).unwrap();
+    let mut cases: Vec<(String, Vec<u8>)> = vec![
+        ("zero-length".into(), Vec::new()),
+        ("half a header".into(), scipy[..60].to_vec()),
+        ("text".into(), b"\x1b[31mnot a mat file\x1b[0m\nsecond line".to_vec()),
+    ];
+    for cut in [128, 136, 200, 1000, scipy.len() - 8] {
+        cases.push((format!("truncated at {cut}"), scipy[..cut].to_vec()));
+    }
+    for cut in [136, 300, compressed.len() - 4] {
+        cases.push((format!("compressed, truncated at {cut}"), compressed[..cut].to_vec()));
+    }
+    let mut garbage = scipy[..128].to_vec();
+    garbage.extend((0..400u32).map(|i| (i.wrapping_mul(2_654_435_761) >> 13) as u8));
+    cases.push(("garbage after a valid header".into(), garbage));
+    let mut tag_garbage = scipy[..128].to_vec();
+    tag_garbage.extend(MI_MATRIX.to_le_bytes());
+    tag_garbage.extend(64u32.to_le_bytes());
+    tag_garbage.extend([0xee; 64]);
+    cases.push(("a matrix element of garbage".into(), tag_garbage));
+    let mut bad_zlib = compressed.clone();
+    for b in &mut bad_zlib[140..200] {
+        *b ^= 0x5a;
+    }
+    cases.push(("corrupt zlib stream".into(), bad_zlib));
+    let mut version = scipy.clone();
+    version[124..126].copy_from_slice(&0x0200u16.to_le_bytes());
+    cases.push(("wrong version bytes".into(), version));
+    let mut endian = scipy.clone();
+    endian[126..128].copy_from_slice(b"XX");
+    cases.push(("bad endian indicator".into(), endian));
+    let record_not_struct = with_header_text(&mat_file(&[double("record", &[1.0])]), "MATLAB 5.0 MAT-file");
+    cases.push(("record is a double".into(), record_not_struct));
+
+    let path = Path::new("Annotations/car_pascal/2008_000123.mat");
+    for (what, bytes) in &cases {
+        let err = parse_mat(bytes, path).expect_err(what);
+        let msg = assert_one_line(&err, "Annotations/car_pascal/2008_000123.mat", what);
+        println!("{what}: {msg}");
+    }
+    // Our own words where the header is at fault.
+    let msg = |i: usize| parse_mat(&cases[i].1, path).unwrap_err().to_string();
+    assert!(msg(0).contains("empty file"), "{}", msg(0));
+    assert!(msg(1).contains("truncated") && msg(1).contains("60 bytes"), "{}", msg(1));
+    let find = |w: &str| cases.iter().position(|(what, _)| what == w).unwrap();
+    assert!(msg(find("wrong version bytes")).contains("version 0x0200"));
+    for (i, (what, _)) in cases.iter().enumerate() {
+        if what.contains("truncated at") && what != "truncated at 128" {
+            assert!(msg(i).contains(": truncated: the variable at byte 128 declares"), "{what}: {}", msg(i));
+        }
+    }
+    assert!(msg(find("truncated at 128")).contains("holds no variables"));
+    assert!(msg(find("corrupt zlib stream")).contains("does not inflate"));
+    assert!(msg(find("garbage after a valid header")).contains("not a readable MATLAB level-5 file"));
+    assert!(msg(find("bad endian indicator")).contains("'XX'"));
+    // From a file on disk, read_mat names it too.
+    let dir = tempfile::tempdir().unwrap();
+    let file = dir.path().join("broken.mat");
+    std::fs::write(&file, &scipy[..500]).unwrap();
+    assert_one_line(&pascal3d::read_mat(&file).unwrap_err(), "broken.mat", "read_mat");
+    assert_one_line(&pascal3d::read_mat(&dir.path().join("missing.mat")).unwrap_err(), "missing.mat", "missing");
+}
+
+#[test]
+fn names_from_the_dataset_files_stay_inside_it() {
+    let cars = vec!["car".to_string()];
+    for bad in ["../../../../etc/passwd", "/etc/passwd", "sub/../../x.jpg", "a\nb.jpg"] {
+        let dir = tempfile::tempdir().unwrap();
+        tiny_root(dir.path());
+        let mat = "Annotations/car_pascal/2008_000003.mat";
+        std::fs::write(dir.path().join(mat), record(bad, &[car(50.0, 0, 4.0)], true)).unwrap();
+        let err = pascal3d::annotations(dir.path(), Split::Test, &cars).unwrap_err();
+        let msg = assert_one_line(&err, "2008_000003.mat", bad);
+        assert!(msg.contains("record.filename"), "{msg}");
+        assert!(matches!(err, DataError::Format { .. }), "{err:?}");
+    }
+    // An id in an image list that climbs out of Annotations/ is refused with its line.
+    let dir = tempfile::tempdir().unwrap();
+    tiny_root(dir.path());
+    std::fs::write(dir.path().join("Image_sets/car_imagenet_val.txt"), "n2\n../../../outside\n").unwrap();
+    let err = pascal3d::annotations(dir.path(), Split::Train, &cars).unwrap_err();
+    let msg = assert_one_line(&err, "car_imagenet_val.txt", "id");
+    assert!(msg.contains("line 2") && msg.contains(".."), "{msg}");
+    // Plain names and `./` still work.
+    let dir = tempfile::tempdir().unwrap();
+    tiny_root(dir.path());
+    std::fs::write(
+        dir.path().join("Annotations/car_pascal/2008_000003.mat"),
+        record("./2008_000003.jpg", &[car(50.0, 0, 4.0)], true),
+    )
+    .unwrap();
+    let test = pascal3d::annotations(dir.path(), Split::Test, &cars).unwrap();
+    assert!(pascal3d::load_crop(&test[0], 8).is_ok());
+}
+
+#[test]
+fn crops_use_the_stored_pixels_of_exif_turned_photos() {
+    // Pascal3D+'s boxes were drawn on the stored pixels (MATLAB's imread ignores EXIF): a photo
+    // tagged "turn 90° clockwise" (tests/fixtures/exif_orientation_6.jpg, 24×16 stored with a red
+    // block in its top-left 8×6 pixels) is cropped as stored.
+    let dir = tempfile::tempdir().unwrap();
+    tiny_root(dir.path());
+    let jpeg = std::fs::read(fixture("exif_orientation_6.jpg")).unwrap();
+    std::fs::write(dir.path().join("Images/car_pascal/2008_000003.jpg"), jpeg).unwrap();
+    let mut red_box = car(50.0, 0, 4.0);
+    red_box.bbox = [1.0, 1.0, 8.0, 6.0];
+    std::fs::write(
+        dir.path().join("Annotations/car_pascal/2008_000003.mat"),
+        record("2008_000003.jpg", &[red_box], true),
+    )
+    .unwrap();
+    let test = pascal3d::annotations(dir.path(), Split::Test, &["car".to_string()]).unwrap();
+    let c = pascal3d::load_crop(&test[0], 8).unwrap();
+    let p = c.get_pixel(4, 4).0;
+    assert!(p[0] > 200 && p[1] < 60 && p[2] < 60, "the crop is of the red block: {p:?}");
+    // load_image (for photos given to `predict`) turns it upright: 16 wide, 24 high.
+    assert_eq!(pascal3d::load_image(&test[0].image).unwrap().dimensions(), (16, 24));
+    assert_eq!(pascal3d::load_stored_image(&test[0].image).unwrap().dimensions(), (24, 16));
+}
+
+#[cfg(unix)]
+#[test]
+fn synthetic_folder_loops_are_an_error() {
+    let dir = tempfile::tempdir().unwrap();
+    let d = dir.path().join("car");
+    std::fs::create_dir_all(&d).unwrap();
+    image::RgbImage::new(4, 4).save(d.join("m_a10_e20_t30_d2.png")).unwrap();
+    std::os::unix::fs::symlink(&d, d.join("loop")).unwrap();
+    let err = pascal3d::synthetic_images(dir.path(), &["car".to_string()]).unwrap_err();
+    assert_one_line(&err, "loop", "symlink loop");
+}

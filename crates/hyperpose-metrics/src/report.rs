@@ -133,15 +133,30 @@ impl ReportBuilder {
 const SYMSOL1: [(&str, &str); 5] =
     [("cone", "cone"), ("cyl", "cyl."), ("tet", "tet."), ("cube", "cube"), ("icosa", "ico.")];
 const SYMSOL2: [(&str, &str); 3] = [("sphereX", "sphX"), ("cylO", "cylO"), ("tetX", "tetX")];
+/// Pascal3D+'s twelve classes in the order of the paper's Table 3 (and IPDF's).
+const PASCAL3D: [(&str, &str); 12] = [
+    ("aeroplane", "aero"),
+    ("bicycle", "bike"),
+    ("boat", "boat"),
+    ("bottle", "bottle"),
+    ("bus", "bus"),
+    ("car", "car"),
+    ("chair", "chair"),
+    ("diningtable", "table"),
+    ("motorbike", "mbike"),
+    ("sofa", "sofa"),
+    ("train", "train"),
+    ("tvmonitor", "tv"),
+];
 
 impl Report {
     /// Markdown tables in the paper's layout: one per data set present — SYMSOL I
-    /// (cone, cyl., tet., cube, ico., avg.), SYMSOL II (sphX, cylO, tetX, avg.) and any other
-    /// classes (alphabetical, avg.) — with one row per metric. Each avg. is over that table's
-    /// columns.
+    /// (cone, cyl., tet., cube, ico., avg.), SYMSOL II (sphX, cylO, tetX, avg.), Pascal3D+
+    /// (the twelve classes in Table 3's order, avg. = the class mean) and any other classes
+    /// (alphabetical, avg.) — with one row per metric. Each avg. is over that table's columns.
     pub fn markdown(&self) -> String {
         let mut out = String::new();
-        let known: Vec<&str> = SYMSOL1.iter().chain(SYMSOL2.iter()).map(|c| c.0).collect();
+        let known: Vec<&str> = SYMSOL1.iter().chain(SYMSOL2.iter()).chain(PASCAL3D.iter()).map(|c| c.0).collect();
         let others: Vec<(String, String)> =
             self.per_class.keys().filter(|k| !known.contains(&k.as_str())).map(|k| (k.clone(), k.clone())).collect();
         let owned = |cols: &[(&str, &str)]| -> Vec<(String, String)> {
@@ -150,8 +165,12 @@ impl Report {
                 .map(|c| (c.0.to_string(), c.1.to_string()))
                 .collect()
         };
-        for (title, cols) in [("SYMSOL I", owned(&SYMSOL1)), ("SYMSOL II", owned(&SYMSOL2)), ("Other classes", others)]
-        {
+        for (title, cols) in [
+            ("SYMSOL I", owned(&SYMSOL1)),
+            ("SYMSOL II", owned(&SYMSOL2)),
+            ("Pascal3D+", owned(&PASCAL3D)),
+            ("Other classes", others),
+        ] {
             if cols.is_empty() {
                 continue;
             }

@@ -2,7 +2,7 @@
 //! loss's estimate of the log density at the ground truth with N random queries,
 //! `log softmax_gt + ln N − ln π²`, against the exact log density normalised on the level-4
 //! grid. The estimate cannot exceed `ln(N/π²)` (the ground truth's own term), so where it
-//! falls short of the exact value the loss's gradient has faded (docs/results.md, #40).
+//! falls short of the exact value the loss's gradient has faded (docs/experiments.md, #40).
 //!
 //! ```sh
 //! cargo run --release -p hyperpose-model --example loss_estimate -- RUN_DIR DATA_DIR [test|train] [IMAGES_PER_SHAPE]

@@ -2,7 +2,7 @@
 //! shape, the highest rotation of the level-3 grid against the image's equivalent rotations.
 //! Each miss beyond 15° prints the turn `Δ = R_peak · R_nearestᵀ` in world coordinates: an
 //! axis in the image plane (z ≈ 0) is a tilt towards or away from the camera, the depth
-//! ambiguity of docs/results.md #44; an axis along z is an in-plane turn.
+//! ambiguity of docs/experiments.md #44; an axis along z is an in-plane turn.
 //!
 //! ```sh
 //! cargo run --release -p hyperpose-model --example mode_check -- RUN_DIR DATA_DIR SHAPE [IMAGES (50)]

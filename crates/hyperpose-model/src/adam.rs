@@ -174,7 +174,7 @@ impl Adam {
         for (_, var) in &self.params {
             let Some(g) = grads.get(var.as_tensor()) else { continue };
             total += match var.device() {
-                Device::Cpu if g.dtype() == DType::F32 => crate::ops::conv::with_slice::<f32, _>(g, "adam", |gs| {
+                Device::Cpu if g.dtype() == DType::F32 => crate::ops::storage::with_slice::<f32, _>(g, "adam", |gs| {
                     // Eight accumulators (batch norm's `sum2`): one running sum waited on the
                     // adder for each of the 7.7 M gradients, 4.8 ms of a step against 2.2 ms.
                     let partial = |c: &[f32]| crate::ops::bn::sum2(c, c, |x, _| x * x);
@@ -202,7 +202,7 @@ impl Adam {
             let lr = lr * lr_scale;
             match mom {
                 Moments::Cpu(m, v) => {
-                    crate::ops::conv::with_slice::<f32, _>(g, "adam", |gs| {
+                    crate::ops::storage::with_slice::<f32, _>(g, "adam", |gs| {
                         let op = FusedStep {
                             grad: gs,
                             m: RefCell::new(&mut m[..]),

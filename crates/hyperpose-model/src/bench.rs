@@ -234,3 +234,168 @@ pub fn density_parts(level: u32) -> Result<[f64; 4]> {
     let gflops = (reps * 256 * d * mlp.hidden() * 2) as f64 / s.elapsed().as_secs_f64() / 1e9;
     Ok([t_rot, t_emb, t_all, gflops])
 }
+
+/// How one training step and one grid density compare between two devices or layer
+/// implementations, from the same weights, batch and queries (`hyperpose bench parity`).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct Parity {
+    /// The reference: `cpu/fused`, `cpu/candle`, `cuda/candle`, …
+    pub reference: String,
+    /// What is compared with it.
+    pub other: String,
+    /// The reference's loss.
+    pub loss_reference: f64,
+    /// The other's loss.
+    pub loss_other: f64,
+    /// `|loss_other − loss_reference| / |loss_reference|`.
+    pub loss_rel_diff: f64,
+    /// Parameters with a gradient.
+    pub params: usize,
+    /// The largest, over parameters, of `max |g_other − g_ref| / max(max |g_ref|, 10⁻³·G)`, `G`
+    /// the largest gradient entry of the whole model: each gradient is measured against its own
+    /// scale, so that a small layer's error is not hidden by a large one's, except gradients
+    /// that are zero in exact arithmetic (the output bias under a softmax), whose rounding noise
+    /// is measured against the model's scale.
+    pub grad_rel_diff: f64,
+    /// The parameter where that largest difference is.
+    pub worst_param: String,
+    /// Grid level of the density check.
+    pub density_level: u32,
+    /// The largest `|log p_other − log p_ref|` over the grid, for the batch's first image
+    /// (evaluation mode, after the step's forward).
+    pub density_max_abs_diff: f64,
+}
+
+/// The benchmark model on `device` with `kernels`; with `from`, every parameter copied from it.
+fn parity_side(
+    b: &TrainStepBench,
+    device: &str,
+    kernels: Kernels,
+    from: Option<&Model>,
+) -> Result<(Model, TrainConfig)> {
+    let cfg = TrainConfig { device: device.to_string(), ..bench_config(b, kernels) };
+    let dev = crate::train::device_for(device)?;
+    let model = Model::new(&cfg.model, &dev, cfg.seed)?;
+    if let Some(source) = from {
+        for (name, p) in model.params().iter() {
+            let src = source.params().get(name).ok_or_else(|| ModelError::Invalid(format!("no parameter {name}")))?;
+            p.var.set(&src.var.as_tensor().to_device(&dev)?)?;
+        }
+    }
+    Ok((model, cfg))
+}
+
+/// Loss, gradients (by parameter name, on the CPU) and the first image's log density on the
+/// grid, for one step of `model` on `batch` with `queries`.
+#[allow(clippy::type_complexity)]
+fn parity_step(
+    model: &Model,
+    cfg: &TrainConfig,
+    batch: &Batch,
+    queries: &[[f32; 9]],
+    grid: &HopfGrid,
+) -> Result<(f64, std::collections::BTreeMap<String, Vec<f32>>, Vec<f32>)> {
+    let images = model.images_tensor(&batch.images, batch.batch_size, batch.height, batch.width)?;
+    let loss = model.loss_weighted(&images, queries, cfg.negative_weight())?;
+    let value = loss.to_dtype(candle_core::DType::F64)?.to_device(&Device::Cpu)?.to_scalar::<f64>()?;
+    let grads = loss.backward()?;
+    let mut out = std::collections::BTreeMap::new();
+    for (name, p) in model.params().iter() {
+        if let Some(g) = grads.get(p.var.as_tensor()) {
+            let g = g.to_device(&Device::Cpu)?.to_dtype(candle_core::DType::F32)?.flatten_all()?.to_vec1::<f32>()?;
+            out.insert(name.clone(), g);
+        }
+    }
+    let first = images.narrow(0, 0, 1)?;
+    let density = model.log_density_on_grid(&first, grid)?.swap_remove(0);
+    Ok((value, out, density))
+}
+
+/// One training step of the benchmark model ([`TrainStepBench`]) on `reference` and on `other`
+/// (each a device name and a layer implementation), from the same weights (made on the
+/// reference, copied parameter by parameter), the same batch and the same queries; and the
+/// level-`level` log density of the first image on both. A `cuda` side needs a `cuda` build and
+/// a GPU; `cpu/fused` against `cpu/candle` checks HyperPose's fused CPU kernels.
+pub fn parity(b: &TrainStepBench, reference: (&str, Kernels), other: (&str, Kernels), level: u32) -> Result<Parity> {
+    let grid = HopfGrid::new(level).map_err(|e| ModelError::Invalid(e.to_string()))?;
+    let name = |(d, k): (&str, Kernels)| format!("{d}/{}", if k == Kernels::Fused { "fused" } else { "candle" });
+    let (m_ref, cfg) = parity_side(b, reference.0, reference.1, None)?;
+    let (m_other, cfg_other) = parity_side(b, other.0, other.1, Some(&m_ref))?;
+    let batch = bench_batch(b);
+    let mut queries = Vec::with_capacity(batch.batch_size * cfg.queries);
+    for (k, gt) in batch.rotations.iter().enumerate() {
+        queries.extend(crate::train::make_queries(cfg.seed, 0, k, cfg.queries, gt, None));
+    }
+    let (l_ref, g_ref, d_ref) = parity_step(&m_ref, &cfg, &batch, &queries, &grid)?;
+    let (l_oth, g_oth, d_oth) = parity_step(&m_other, &cfg_other, &batch, &queries, &grid)?;
+    let (mut worst, mut worst_param) = (0.0f64, String::new());
+    let max_abs = |g: &[f32]| g.iter().fold(0f64, |m, v| m.max(f64::from(v.abs())));
+    let global = g_ref.values().map(|g| max_abs(g)).fold(0f64, f64::max);
+    for (p, gr) in &g_ref {
+        let go = g_oth.get(p).ok_or_else(|| ModelError::Invalid(format!("{p} has no gradient on {}", name(other))))?;
+        let scale = max_abs(gr).max(PARITY_FLOOR * global).max(1e-30);
+        let diff = gr.iter().zip(go).fold(0f64, |m, (a, b)| m.max(f64::from((a - b).abs())));
+        let r = diff / scale;
+        if worst_param.is_empty() || r > worst {
+            (worst, worst_param) = (r, p.clone());
+        }
+    }
+    let density_max_abs_diff = d_ref.iter().zip(&d_oth).fold(0f64, |m, (a, b)| m.max(f64::from((a - b).abs())));
+    Ok(Parity {
+        reference: name(reference),
+        other: name(other),
+        loss_reference: l_ref,
+        loss_other: l_oth,
+        loss_rel_diff: (l_oth - l_ref).abs() / l_ref.abs().max(1e-30),
+        params: g_ref.len(),
+        grad_rel_diff: worst,
+        worst_param,
+        density_level: level,
+        density_max_abs_diff,
+    })
+}
+
+/// [`Parity::grad_rel_diff`]'s floor, relative to the model's largest gradient entry.
+const PARITY_FLOOR: f64 = 1e-3;
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn tiny() -> TrainStepBench {
+        TrainStepBench {
+            backbone: BackboneKind::Resnet18,
+            width: 8,
+            // Batch norm over 4 images of 2×2 in the last stage: at 1×1 over 2 images its
+            // normalisation is ill-conditioned and f32 rounding alone moves gradients by 2 %.
+            size: 64,
+            batch: 4,
+            queries: 16,
+            head: HeadConfig::Hyper { hidden: 8 },
+            runs: 1,
+            device: "cpu".into(),
+        }
+    }
+
+    #[test]
+    fn fused_cpu_kernels_match_candle_on_a_step_and_a_density() {
+        let p = parity(&tiny(), ("cpu", Kernels::Candle), ("cpu", Kernels::Fused), 1).unwrap();
+        assert_eq!((p.reference.as_str(), p.other.as_str()), ("cpu/candle", "cpu/fused"));
+        assert!(p.params > 10, "{p:?}");
+        assert!(p.loss_rel_diff < 1e-5, "{p:?}");
+        assert!(p.grad_rel_diff < 1e-3, "{p:?}");
+        assert!(p.density_max_abs_diff < 1e-4, "{p:?}");
+        assert!(!p.worst_param.is_empty());
+        // The same side against itself agrees exactly; different weights would not.
+        let same = parity(&tiny(), ("cpu", Kernels::Fused), ("cpu", Kernels::Fused), 0).unwrap();
+        assert_eq!(same.loss_rel_diff, 0.0);
+        assert_eq!(same.grad_rel_diff, 0.0);
+        assert_eq!(same.density_max_abs_diff, 0.0);
+    }
+
+    #[test]
+    fn a_cuda_side_without_a_gpu_is_an_error() {
+        let e = parity(&tiny(), ("cpu", Kernels::Fused), ("cuda", Kernels::Candle), 0).unwrap_err().to_string();
+        assert!(e.contains("CUDA"), "{e}");
+    }
+}

@@ -137,36 +137,26 @@ fn sync_dir(dir: &Path) {
     }
 }
 
-fn tmp_path(path: &Path) -> PathBuf {
-    let name = path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default();
-    path.with_file_name(format!(".{name}.tmp{}", std::process::id()))
-}
-
-/// Writes `path` atomically: `write` fills a temporary file next to it, which is then
-/// fsynced and renamed over `path`.
+/// Writes `path` atomically ([`hyperpose_io::write_atomic_with`]): `write` fills a temporary
+/// file next to it, which is then fsynced and renamed over `path`.
 pub fn atomic_write_with(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let tmp = tmp_path(path);
-    let res = write(&tmp).and_then(|()| {
-        let f = File::open(&tmp).map_err(|e| ModelError::io(&tmp, e))?;
-        f.sync_all().map_err(|e| ModelError::io(&tmp, e))?;
-        std::fs::rename(&tmp, path).map_err(|e| ModelError::io(path, e))?;
-        if let Some(dir) = path.parent().filter(|d| !d.as_os_str().is_empty()) {
-            sync_dir(dir);
-        }
-        Ok(())
+    let mut failed = None;
+    let io = hyperpose_io::write_atomic_with(path, |tmp| {
+        write(tmp).map_err(|e| {
+            failed = Some(e);
+            std::io::Error::other("the writer failed")
+        })
     });
-    if res.is_err() {
-        let _ = std::fs::remove_file(&tmp);
+    match (failed, io) {
+        (Some(e), _) => Err(e),
+        (None, Err(e)) => Err(ModelError::io(path, e)),
+        (None, Ok(())) => Ok(()),
     }
-    res
 }
 
 /// Writes `bytes` to `path` atomically.
 pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
-    atomic_write_with(path, |tmp| {
-        let mut f = File::create(tmp).map_err(|e| ModelError::io(tmp, e))?;
-        f.write_all(bytes).map_err(|e| ModelError::io(tmp, e))
-    })
+    hyperpose_io::write_atomic(path, bytes).map_err(|e| ModelError::io(path, e))
 }
 
 impl CheckpointState {

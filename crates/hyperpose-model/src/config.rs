@@ -183,7 +183,7 @@ pub struct TrainConfig {
     /// `icosa = 2`); unnamed shapes appear once. Why a knob: in one model for five solids the
     /// icosahedron learns last. On SYMSOL I-lite, drawing it 2× or 3× as often gained it
     /// 0.65–0.96 of log likelihood. The other four shapes lost about as much in total, so
-    /// the average was level or worse (docs/results.md, #30–#32). Empty (the default, as in
+    /// the average was level or worse (docs/experiments.md, #30–#32). Empty (the default, as in
     /// the paper): uniform.
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub shape_repeats: BTreeMap<String, u32>,
@@ -191,7 +191,7 @@ pub struct TrainConfig {
     /// the drawn non-ground-truth queries' terms are weighted by `(loss_queries − 1) /
     /// (queries − 1)` ([`crate::Model::loss_weighted`]). Why a knob: the ground truth's own
     /// term caps IPDF's loss at a density of `queries/π²`; with few queries a sharp model's
-    /// gradient fades below the density it could reach (docs/results.md, #40). On
+    /// gradient fades below the density it could reach (docs/experiments.md, #40). On
     /// SYMSOL I-lite, 4096 with 1024 drawn lost 0.32 of log likelihood (#42). `None` (the
     /// default, as in the paper): `queries`.
     #[serde(skip_serializing_if = "Option::is_none")]
@@ -202,7 +202,7 @@ pub struct TrainConfig {
     /// either way). SYMSOL data only: the label's turn
     /// assumes a camera whose axis is world z through the image centre, the renderer's frame.
     /// Why a knob: on SYMSOL I-lite the model fits its 4000 images per shape 2 nats better
-    /// than the test images (docs/results.md, #44), and a turned image is a new view with an
+    /// than the test images (docs/experiments.md, #44), and a turned image is a new view with an
     /// exact label. `"none"` (the default, as in the paper): the images as stored.
     #[serde(with = "in_plane_serde", skip_serializing_if = "is_no_turn")]
     pub in_plane_rotation: InPlaneRotation,
@@ -212,10 +212,29 @@ pub struct TrainConfig {
     /// mirrored label, shading included) or `"line:D"` (across the line at D degrees from the
     /// image's x axis). SYMSOL data only: the label is mirrored with the solid's own mirror
     /// symmetry. Why a knob: each mirrored image is a new view with an exact label, which is
-    /// what the in-plane turns gained by (docs/results.md, #44–#47), without turning the light.
+    /// what the in-plane turns gained by (docs/experiments.md, #44–#47), without turning the light.
     /// `"none"` (the default, as in the paper): the images as stored.
     #[serde(with = "mirror_serde", skip_serializing_if = "is_no_mirror")]
     pub mirror: Mirror,
+    /// Folder and BOP data: the objects to train on: names from `objects.json` /
+    /// `annotations.jsonl` (folder), or object ids such as `"5"` (BOP). Empty (the default):
+    /// all of them.
+    #[serde(skip_serializing_if = "Vec::is_empty")]
+    pub objects: Vec<String>,
+    /// BOP data: the split folder to train on (`train_pbr`, `train_real`, …); `None` (the
+    /// default): the first of `train_pbr`, `train_real`, `train`, `train_primesense` found.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub data_split: Option<String>,
+    /// BOP data: keep object instances with at least this visible fraction (`visib_fract`).
+    #[serde(skip_serializing_if = "is_default_visib")]
+    pub min_visib_fract: f64,
+}
+
+/// BOP's usual threshold of visibility, [`TrainConfig::min_visib_fract`]'s default.
+pub const DEFAULT_MIN_VISIB_FRACT: f64 = 0.1;
+
+fn is_default_visib(v: &f64) -> bool {
+    *v == DEFAULT_MIN_VISIB_FRACT
 }
 
 fn is_no_mirror(m: &Mirror) -> bool {
@@ -267,6 +286,36 @@ pub enum DataFormat {
     Symsol,
     /// Pascal3D+ 1.1.
     Pascal3d,
+    /// A folder of your own objects (`annotations.jsonl`, [`hyperpose_data::folder`]).
+    Folder,
+    /// The BOP benchmark format ([`hyperpose_data::bop`]).
+    Bop,
+}
+
+impl DataFormat {
+    /// The accepted names, for messages.
+    pub const NAMES: &'static str = "symsol, pascal3d, folder or bop";
+
+    /// The format named `name` (`symsol`, `pascal3d`, `folder`, `bop`).
+    pub fn from_name(name: &str) -> Option<DataFormat> {
+        Some(match name {
+            "symsol" => DataFormat::Symsol,
+            "pascal3d" => DataFormat::Pascal3d,
+            "folder" => DataFormat::Folder,
+            "bop" => DataFormat::Bop,
+            _ => return None,
+        })
+    }
+
+    /// The format's name.
+    pub fn name(self) -> &'static str {
+        match self {
+            DataFormat::Symsol => "symsol",
+            DataFormat::Pascal3d => "pascal3d",
+            DataFormat::Folder => "folder",
+            DataFormat::Bop => "bop",
+        }
+    }
 }
 
 impl Default for TrainConfig {
@@ -302,6 +351,9 @@ impl Default for TrainConfig {
             loss_queries: None,
             in_plane_rotation: InPlaneRotation::None,
             mirror: Mirror::None,
+            objects: Vec::new(),
+            data_split: None,
+            min_visib_fract: DEFAULT_MIN_VISIB_FRACT,
         }
     }
 }
@@ -368,7 +420,23 @@ impl TrainConfig {
             ));
         }
         if self.mirror != Mirror::None && self.data_format != DataFormat::Symsol {
-            return bad(format!("mirror = \"{}\" applies to SYMSOL data only", self.mirror.name()));
+            return bad(format!(
+                "mirror = \"{}\" applies to SYMSOL data only: mirroring a {} image needs each object's mirror \
+                 symmetry, which the dataset does not give",
+                self.mirror.name(),
+                self.data_format.name()
+            ));
+        }
+        if !self.objects.is_empty() && !matches!(self.data_format, DataFormat::Folder | DataFormat::Bop) {
+            return bad("objects applies to folder and BOP data only (Pascal3D+ uses classes)".into());
+        }
+        if self.data_format == DataFormat::Bop {
+            if let Some(o) = self.objects.iter().find(|o| o.parse::<u32>().is_err()) {
+                return bad(format!("objects: BOP objects are ids such as \"5\", got \"{o}\""));
+            }
+        }
+        if !(0.0..=1.0).contains(&self.min_visib_fract) {
+            return bad(format!("min_visib_fract must be in [0, 1], got {}", self.min_visib_fract));
         }
         if self.image_size < 32 {
             return bad(format!("image_size must be at least 32 pixels, got {}", self.image_size));

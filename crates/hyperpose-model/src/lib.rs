@@ -14,6 +14,8 @@
 //! - [`adam`]: the fused in-place Adam; [`train`]: the training loop, checkpoints and resume;
 //!   [`budget`]: runs planned to, and stopped at, a wall-clock budget;
 //! - [`density`]: the fused CPU kernel for a generated MLP over millions of rotations;
+//! - [`predict`]: inference from a run folder ([`predict::Predictor`]): images in, log
+//!   densities over SO(3) out, preprocessed exactly as in training;
 //! - [`alloc`] and [`fpenv`]: the process settings training wants (glibc's heap kept, and
 //!   subnormal floats flushed to zero).
 //!
@@ -51,6 +53,7 @@ mod model;
 pub mod ops;
 pub mod params;
 pub mod pool;
+pub mod predict;
 pub mod resnet;
 pub mod train;
 

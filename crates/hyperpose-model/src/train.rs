@@ -99,17 +99,75 @@ pub struct MetricsLine {
     pub seconds: f64,
 }
 
-/// Picks the device named in a configuration.
+/// Picks the device named in a configuration (`cpu` or `cuda`).
+///
+/// `cuda` fails with one line, never a panic: in a build without the `cuda` feature it says how
+/// to rebuild, and in a `cuda` build on a machine without a driver or a GPU it names what is
+/// missing (see [`cuda_device`]).
 pub fn device_for(name: &str) -> Result<Device> {
     match name {
         "cpu" => Ok(Device::Cpu),
-        "cuda" => Device::new_cuda(0).map_err(|e| {
-            ModelError::Invalid(format!(
-                "cannot use the CUDA device ({e}); was the binary built with `--features cuda`?"
-            ))
-        }),
+        "cuda" => cuda_device(0),
         other => Err(ModelError::Invalid(format!("unknown device `{other}` (cpu or cuda)"))),
     }
+}
+
+/// CUDA device `ordinal`, after checking that CUDA's libraries can be loaded.
+///
+/// cudarc opens libcuda, cuBLAS, cuBLASLt, cuRAND and NVRTC at their first use and panics when
+/// one is missing, deep inside the first kernel launch; checking them all here turns that into
+/// an error that says which library to put on `LD_LIBRARY_PATH`.
+#[cfg(feature = "cuda")]
+pub fn cuda_device(ordinal: usize) -> Result<Device> {
+    use candle_core::cuda_backend::cudarc;
+    let missing =
+        |what: &str, hint: &str| ModelError::Invalid(format!("no CUDA device found: {what} cannot be loaded ({hint})"));
+    // SAFETY: each check only dlopens the library by its usual names and closes it again.
+    unsafe {
+        if !cudarc::driver::sys::is_culib_present() {
+            return Err(missing("the NVIDIA driver library libcuda.so", "no NVIDIA driver on this machine?"));
+        }
+        let libraries = [
+            ("cuBLAS (libcublas.so.13)", cudarc::cublas::sys::is_culib_present()),
+            ("cuBLASLt (libcublasLt.so.13)", cudarc::cublaslt::sys::is_culib_present()),
+            ("cuRAND (libcurand.so.10)", cudarc::curand::sys::is_culib_present()),
+            ("NVRTC (libnvrtc.so.13)", cudarc::nvrtc::sys::is_culib_present()),
+        ];
+        if let Some((name, _)) = libraries.iter().find(|(_, present)| !present) {
+            return Err(missing(name, "add the folder that holds it to LD_LIBRARY_PATH; docs/gpu.md"));
+        }
+    }
+    // A driver without a usable GPU is an error from cuInit; anything cudarc still panics on
+    // (an older driver missing a symbol) is caught and reported the same way.
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let made = std::panic::catch_unwind(|| Device::new_cuda(ordinal));
+    std::panic::set_hook(hook);
+    match made {
+        Ok(Ok(device)) => Ok(device),
+        Ok(Err(e)) => Err(ModelError::Invalid(format!("no CUDA device found: CUDA device {ordinal}: {e}"))),
+        Err(panic) => {
+            let why = panic
+                .downcast_ref::<String>()
+                .map(String::as_str)
+                .or_else(|| panic.downcast_ref::<&str>().copied())
+                .unwrap_or("cudarc panicked");
+            Err(ModelError::Invalid(format!(
+                "no CUDA device found: CUDA device {ordinal}: {}",
+                why.lines().next().unwrap_or(why)
+            )))
+        }
+    }
+}
+
+/// Without the `cuda` feature there is no CUDA device: says how to build one in.
+#[cfg(not(feature = "cuda"))]
+pub fn cuda_device(_ordinal: usize) -> Result<Device> {
+    Err(ModelError::Invalid(
+        "this binary was built without CUDA: build it with `scripts/cuda-build` (or `cargo build --release \
+         -p hyperpose --features cuda`), see docs/gpu.md"
+            .into(),
+    ))
 }
 
 fn splitmix(mut z: u64) -> u64 {
@@ -164,11 +222,6 @@ fn data_source(cfg: &TrainConfig) -> Result<DataSource> {
         .map(|s| Shape::from_name(s).ok_or_else(|| ModelError::Invalid(format!("unknown shape `{s}`"))))
         .collect::<Result<Vec<_>>>()?;
     Ok(match (&cfg.data, cfg.data_format) {
-        (None, DataFormat::Pascal3d) => {
-            return Err(ModelError::Invalid(
-                "data_format = \"pascal3d\" needs the dataset path (--data PASCAL3D_ROOT)".into(),
-            ))
-        }
         (None, DataFormat::Symsol) => DataSource::Synthetic { shapes, seed: cfg.seed },
         (Some(path), DataFormat::Symsol) => DataSource::Symsol { path: path.clone(), split: Split::Train, shapes },
         (Some(path), DataFormat::Pascal3d) => DataSource::Pascal3d {
@@ -178,6 +231,21 @@ fn data_source(cfg: &TrainConfig) -> Result<DataSource> {
             synthetic: cfg.synthetic_data.clone(),
             real_fraction: cfg.real_fraction,
         },
+        (Some(path), DataFormat::Folder) => {
+            DataSource::Folder { path: path.clone(), split: Split::Train, objects: cfg.objects.clone() }
+        }
+        (Some(path), DataFormat::Bop) => DataSource::Bop {
+            path: path.clone(),
+            split: cfg.data_split.clone().unwrap_or_else(|| "train".into()),
+            objects: cfg.objects.iter().map(|o| o.parse().expect("validated object ids")).collect(),
+            min_visib_fract: cfg.min_visib_fract,
+        },
+        (None, f) => {
+            return Err(ModelError::Invalid(format!(
+                "data_format = \"{}\" needs the dataset path (--data PATH)",
+                f.name()
+            )))
+        }
     })
 }
 
@@ -223,6 +291,9 @@ pub struct Trainer {
     seconds: f64,
     /// Sum and count of the losses since the last metrics line.
     log_acc: (f64, u64),
+    /// A loader opened before the run's files were written (so that bad data fails first),
+    /// and the step it starts at; [`Trainer::run`] takes it when the step still matches.
+    loader: Option<(u64, Loader)>,
 }
 
 impl Trainer {
@@ -243,7 +314,7 @@ impl Trainer {
                 Some(HopfGrid::from_size(cfg.queries).map_err(|e| ModelError::Invalid(e.to_string()))?.rotations())
             }
         };
-        Ok(Trainer { cfg, model, adam, step: 0, grid, seconds: 0.0, log_acc: (0.0, 0) })
+        Ok(Trainer { cfg, model, adam, step: 0, grid, seconds: 0.0, log_acc: (0.0, 0), loader: None })
     }
 
     /// Restores the last checkpoint of a run folder.
@@ -380,7 +451,10 @@ impl Trainer {
             .open(&metrics_path)
             .map_err(|e| ModelError::io(&metrics_path, e))?;
         let progress = Progress::new(opts.progress, self.step, self.cfg.iterations);
-        let mut loader = profile::time("run.open_loader", || open_loader(&self.cfg, self.step))?;
+        let mut loader = match self.loader.take() {
+            Some((step, loader)) if step == self.step => loader,
+            _ => profile::time("run.open_loader", || open_loader(&self.cfg, self.step))?,
+        };
         let eval_set = if self.cfg.eval_every > 0 { Some(EvalSet::new(&self.cfg)?) } else { None };
         let mut last_checkpoint = CheckpointState::read(run_dir).ok().map(|s| s.step);
         let mut interrupted = false;
@@ -559,7 +633,10 @@ pub fn start_run(cfg: TrainConfig, lock: &RunLock) -> Result<Trainer> {
             return Err(ModelError::Data(format!("{}: no such file or folder", path.display())));
         }
     }
-    let t = Trainer::new(cfg)?;
+    let mut t = Trainer::new(cfg)?;
+    // The dataset is indexed (every annotation checked) before anything is written, so a bad
+    // dataset leaves no half-made run behind.
+    t.loader = Some((t.step, open_loader(&t.cfg, t.step)?));
     remove_leftovers(run_dir)?;
     atomic_write(&run_dir.join(CONFIG_FILE), t.cfg.to_toml().as_bytes())?;
     atomic_write(&run_dir.join(METRICS_FILE), b"")?;

@@ -1,8 +1,7 @@
 //! Atomic output: a temporary file in the destination folder, then a rename.
 
 use crate::error::{Result, VizError};
-use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 /// The output formats a plot can be written as.
 #[derive(Clone, Copy, Debug, PartialEq, Eq)]
@@ -28,25 +27,13 @@ fn io(path: &Path) -> impl FnOnce(std::io::Error) -> VizError + '_ {
     move |source| VizError::Io { path: path.to_path_buf(), source }
 }
 
-/// Writes `bytes` to `path` atomically: readers see the old file or the whole new one.
+/// Writes `bytes` to `path` atomically ([`hyperpose_io::write_atomic`]): readers see the old
+/// file or the whole new one.
 pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    let dir = match path.parent() {
-        Some(d) if !d.as_os_str().is_empty() => d.to_path_buf(),
-        _ => PathBuf::from("."),
-    };
-    let name = path.file_name().ok_or_else(|| VizError::Invalid(format!("{}: not a file name", path.display())))?;
-    let tmp = dir.join(format!(".{}.tmp{}", name.to_string_lossy(), std::process::id()));
-    let result = (|| {
-        let mut file = std::fs::File::create(&tmp).map_err(io(&tmp))?;
-        file.write_all(bytes).map_err(io(&tmp))?;
-        file.sync_all().map_err(io(&tmp))?;
-        drop(file);
-        std::fs::rename(&tmp, path).map_err(io(path))
-    })();
-    if result.is_err() {
-        let _ = std::fs::remove_file(&tmp);
+    if path.file_name().is_none() {
+        return Err(VizError::Invalid(format!("{}: not a file name", path.display())));
     }
-    result
+    hyperpose_io::write_atomic(path, bytes).map_err(io(path))
 }
 
 /// Encodes an RGBA image as an (opaque, RGB) PNG and writes it atomically.

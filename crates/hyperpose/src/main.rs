@@ -2,7 +2,7 @@
 //! rotations from images (HyperPosePDF). This binary only parses arguments; the
 //! work lives in the library crates.
 
-mod cmd;
+use hyperpose_cli as cmd;
 
 use clap::{Parser, Subcommand};
 
@@ -26,15 +26,15 @@ enum Command {
     /// Write the equivolumetric SO(3) grid of Implicit-PDF as a NumPy .npy array [N, 3, 3].
     Grid(cmd::grid::Args),
     /// Train a HyperPosePDF or IPDF model (or resume a run).
-    Train(cmd::train::Args),
+    Train(Box<cmd::train::Args>),
     /// Time a training step or a grid density (one JSON line).
     Bench(cmd::bench::Args),
-    /// Render synthetic SYMSOL solids and write them as a TFDS symmetric_solids folder.
+    /// Render synthetic SYMSOL solids as a TFDS symmetric_solids folder or a folder dataset.
     Render(cmd::render::Args),
-    /// List or count the examples of a dataset (SYMSOL or Pascal3D+).
+    /// List or count the examples of a dataset (SYMSOL, Pascal3D+, a folder of your own, BOP).
     Data(cmd::data::Args),
-    /// Evaluate a trained run: log likelihood, spread, Acc@15/30, median error per shape.
-    Eval(cmd::eval::Args),
+    /// Evaluate a trained run: log likelihood, spread, Acc@15/30, median error per shape or class.
+    Eval(Box<cmd::eval::Args>),
     /// Predict the distribution over rotations of images: modes, entropy, density on the grid.
     Predict(cmd::predict::Args),
     /// Draw figures (PNG/SVG): IPDF's distribution plot, the grid, training curves.
@@ -60,11 +60,11 @@ fn main() {
     let result = set_subnormals().and_then(|()| match cli.command {
         Command::Demo(args) => cmd::demo::run(args),
         Command::Grid(args) => cmd::grid::run(args),
-        Command::Train(args) => cmd::train::run(args),
+        Command::Train(args) => cmd::train::run(*args),
         Command::Bench(args) => cmd::bench::run(args),
         Command::Render(args) => cmd::render::run(args),
         Command::Data(args) => cmd::data::run(args),
-        Command::Eval(args) => cmd::eval::run(args),
+        Command::Eval(args) => cmd::eval::run(*args),
         Command::Predict(args) => cmd::predict::run(args),
         Command::Plot(args) => cmd::plot::run(args),
     });

@@ -30,3 +30,21 @@ fn train_step_refuses_a_zero_width_backbone() {
     assert!(err.contains("backbone_width must be at least 1"), "{err}");
     assert!(!err.contains("panicked"), "{err}");
 }
+
+#[test]
+fn parity_compares_the_fused_cpu_kernels_with_candle_and_refuses_a_missing_gpu() {
+    let args = ["bench", "parity", "--backbone-width", "8", "--batch", "4", "--queries", "16", "--level", "1"];
+    let o = hyperpose(&[&args[..], &["--device", "cpu", "--kernels", "candle"]].concat());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_str(String::from_utf8(o.stdout).unwrap().trim()).unwrap();
+    assert_eq!(v["reference"], "cpu/fused");
+    assert_eq!(v["other"], "cpu/candle");
+    assert!(v["grad_rel_diff"].as_f64().unwrap() < 1e-3, "{v}");
+    assert!(v["density_max_abs_diff"].as_f64().unwrap() < 1e-4, "{v}");
+    // The default compares with CUDA: on a machine or build without it, one clear line.
+    if !std::path::Path::new("/proc/driver/nvidia/version").exists() {
+        let o = hyperpose(&args);
+        let err = String::from_utf8_lossy(&o.stderr);
+        assert!(!o.status.success() && err.contains("CUDA") && !err.contains("panicked"), "{err}");
+    }
+}

@@ -22,9 +22,11 @@ fn grid_file_matches_reference_sums() {
 
     // NumPy, when present (CI installs it and sets HYPERPOSE_REQUIRE_NUMPY=1).
     let script = format!(
-        "import numpy as np; a = np.load(r'{}'); assert a.shape == (4608, 3, 3) and a.dtype == np.float64; \
+        "import numpy as np; a = np.load(r'{0}'); assert a.shape == (4608, 3, 3) and a.dtype == np.float64; \
          assert abs(np.abs(a).sum() - 20720.856953) < 1e-5; \
-         assert np.allclose(np.einsum('nij,nkj->nik', a, a), np.eye(3)); print('numpy ok')",
+         assert np.allclose(np.einsum('nij,nkj->nik', a, a), np.eye(3)); \
+         import io; b = io.BytesIO(); np.save(b, a); assert b.getvalue() == open(r'{0}', 'rb').read(), 'not numpy.save bytes'; \
+         print('numpy ok')",
         out.display()
     );
     match Command::new("python3").args(["-c", &script]).output() {

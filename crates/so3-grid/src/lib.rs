@@ -37,7 +37,7 @@ pub use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
 pub use random::{uniform_rotation, uniform_rotations};
 pub use rotation::{
     check_rotation, from_row_major, from_row_major_f32, geodesic_distance, geodesic_error_deg, min_geodesic_distance,
-    project_to_so3, to_row_major, to_row_major_f32, NotARotation,
+    project_to_so3, to_row_major, to_row_major_f32, validate_rotation, NotARotation,
 };
 pub use symmetry::SymmetryGroup;
 pub use wigner::{

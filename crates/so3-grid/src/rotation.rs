@@ -122,6 +122,13 @@ impl std::error::Error for NotARotation {}
 /// The returned rotation is [`project_to_so3`] of `m`, so downstream code always sees
 /// an exact rotation even when the input was stored in f32.
 pub fn check_rotation(m: &Matrix3<f64>, tol: f64) -> Result<Rotation3<f64>, NotARotation> {
+    validate_rotation(m, tol)?;
+    Ok(project_to_so3(m))
+}
+
+/// The test of [`check_rotation`] without its projection: for callers that take the matrix
+/// as given (an SVD per matrix would cost more than the work on a million of them).
+pub fn validate_rotation(m: &Matrix3<f64>, tol: f64) -> Result<(), NotARotation> {
     if m.iter().any(|v| !v.is_finite()) {
         return Err(NotARotation::NotFinite);
     }
@@ -133,7 +140,7 @@ pub fn check_rotation(m: &Matrix3<f64>, tol: f64) -> Result<Rotation3<f64>, NotA
     if (det - 1.0).abs() > tol {
         return Err(NotARotation::Reflection { det });
     }
-    Ok(project_to_so3(m))
+    Ok(())
 }
 
 /// The rotation nearest to `m` in the Frobenius norm (`U diag(1,1,det(UVᵀ)) Vᵀ` from the SVD).

@@ -14,8 +14,8 @@ use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Error, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::ops::conv::{build_par, cpu_slice, from_vec, with_slice, zero};
 use crate::ops::profile;
+use crate::ops::storage::{build_par, cpu_slice, from_vec, with_slice, zero};
 
 /// Per-channel mean and (biased) variance.
 #[derive(Debug, Clone, Default)]

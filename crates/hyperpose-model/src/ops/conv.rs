@@ -22,118 +22,16 @@
 //! (16 MB in f32) and otherwise recompute them, and compute only the gradients whose
 //! argument is tracked ([`Tensor::track_op`]): the stem's image input gets none.
 
-use candle_core::{CpuStorage, CustomOp2, DType, Device, Error, Layout, Result, Shape, Storage, Tensor, WithDType};
+use candle_core::{CpuStorage, CustomOp2, DType, Error, Layout, Result, Shape, Tensor, WithDType};
 use std::mem::MaybeUninit;
 use std::sync::Mutex;
 
 use candle_core::backend::BackendStorage;
 use rayon::prelude::*;
 
-use crate::ops::{mlp, profile};
-
-/// The elements of a contiguous tensor stored in `s` with layout `l`.
-pub(crate) fn cpu_slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [T]> {
-    let (a, b) = l
-        .contiguous_offsets()
-        .ok_or_else(|| Error::Msg(format!("{op}: the input of shape {:?} must be contiguous", l.shape().dims())))?;
-    Ok(&T::cpu_storage_as_slice(s)?[a..b])
-}
-
-/// Runs `f` on the elements of `t` (made contiguous first), which must be a CPU tensor of `T`.
-pub(crate) fn with_slice<T: WithDType, R>(t: &Tensor, op: &str, f: impl FnOnce(&[T]) -> Result<R>) -> Result<R> {
-    let t = t.contiguous()?;
-    let (st, l) = t.storage_and_layout();
-    match &*st {
-        Storage::Cpu(s) => f(cpu_slice::<T>(s, l, op)?),
-        _ => Err(Error::Msg(format!("{op}: the fused kernel runs on the CPU only"))),
-    }
-}
-
-/// A CPU tensor of `dims` holding `v`.
-pub(crate) fn from_vec<T: WithDType>(v: Vec<T>, dims: &[usize]) -> Result<Tensor> {
-    Tensor::from_vec(v, dims, &Device::Cpu)
-}
-
-/// A vector of `n` elements built in parallel chunks of `chunk` elements by `f(index, chunk)`,
-/// which must write every element of its chunk (the buffer is not zeroed first: zeroing
-/// costs a pass over memory that these kernels would then overwrite).
-pub(crate) fn build_par<T: WithDType>(
-    n: usize,
-    chunk: usize,
-    f: impl Fn(usize, &mut [MaybeUninit<T>]) + Sync + Send,
-) -> Vec<T> {
-    let mut v = Vec::with_capacity(n);
-    v.spare_capacity_mut()[..n].par_chunks_mut(chunk.max(1)).enumerate().for_each(|(i, c)| f(i, c));
-    // SAFETY: `f` wrote every element of every chunk, and the chunks cover 0..n.
-    unsafe { v.set_len(n) };
-    v
-}
-
-/// `n` elements written by `f(ptr)` (a gemm that overwrites all of them) before they are read.
-///
-/// # Safety
-/// `f` must write all `n` elements behind the pointer.
-pub(crate) unsafe fn build_with<T: WithDType>(n: usize, f: impl FnOnce(*mut T)) -> Vec<T> {
-    let mut v: Vec<T> = Vec::with_capacity(n);
-    f(v.as_mut_ptr());
-    v.set_len(n);
-    v
-}
-
-/// Zero of `T`.
-#[inline]
-pub(crate) fn zero<T: WithDType>() -> T {
-    T::from_f64(0.0)
-}
-
-/// `dst [m×n] = (read_dst ? dst : 0) + lhs [m×k] · rhs [k×n]`, every matrix given by a
-/// pointer, a row stride and a column stride (in elements).
-///
-/// # Safety
-/// Each pointer must cover its matrix at the given strides, and `dst` must not alias `lhs`
-/// or `rhs`.
-#[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn gemm_strided<T: WithDType>(
-    m: usize,
-    n: usize,
-    k: usize,
-    dst: *mut T,
-    dst_rs: usize,
-    dst_cs: usize,
-    read_dst: bool,
-    lhs: *const T,
-    lhs_rs: usize,
-    lhs_cs: usize,
-    rhs: *const T,
-    rhs_rs: usize,
-    rhs_cs: usize,
-) {
-    let _p = profile::scope("conv.gemm");
-    let threads = rayon::current_num_threads();
-    let par =
-        if threads > 1 && m * n * k > 1 << 16 { gemm::Parallelism::Rayon(threads) } else { gemm::Parallelism::None };
-    gemm::gemm(
-        m,
-        n,
-        k,
-        dst,
-        dst_cs as isize,
-        dst_rs as isize,
-        read_dst,
-        lhs,
-        lhs_cs as isize,
-        lhs_rs as isize,
-        rhs,
-        rhs_cs as isize,
-        rhs_rs as isize,
-        T::from_f64(1.0),
-        T::from_f64(1.0),
-        false,
-        false,
-        false,
-        par,
-    );
-}
+use crate::ops::gemm;
+use crate::ops::profile;
+use crate::ops::storage::{build_par, build_with, cpu_slice, from_vec, with_slice, zero};
 
 /// Sizes of one convolution.
 #[derive(Debug, Clone, Copy)]
@@ -343,7 +241,7 @@ fn forward<T: WithDType>(x: &[T], w: &[T], g: &Geom) -> (Vec<T>, Option<Vec<T>>)
     // gemm overwrites all of out.
     let out = unsafe {
         build_with(g.cout * cols, |o| {
-            gemm_strided(g.cout, cols, rows, o, cols, 1, false, w.as_ptr(), rows, 1, col.as_ptr(), cols, 1)
+            gemm::parallel(g.cout, cols, rows, o, cols, 1, false, w.as_ptr(), rows, 1, col.as_ptr(), cols, 1)
         })
     };
     let y = if g.b == 1 { out } else { transpose_bc(&out, g.b, g.cout, g.pix(), true) };
@@ -416,7 +314,7 @@ fn forward_per_image<T: WithDType>(x: &[T], w: &[T], g: &Geom) -> (Vec<T>, Optio
         // SAFETY: w is [cout × rows], the columns [rows × pix] and yb [cout × pix], all
         // row-major; the gemm overwrites all of yb.
         unsafe {
-            mlp::gemm_strided(
+            gemm::single(
                 g.cout,
                 pix,
                 rows,
@@ -494,7 +392,7 @@ fn backward_per_image<T: WithDType>(
                         // ∂w [cout × rows] (+)= grad_b [cout × pix] · colᵀ [pix × rows].
                         // SAFETY: the columns are [rows × pix] row-major, read transposed.
                         unsafe {
-                            mlp::gemm_strided(
+                            gemm::single(
                                 g.cout,
                                 rows,
                                 pix,
@@ -516,7 +414,7 @@ fn backward_per_image<T: WithDType>(
                         // ∂col [rows × pix] = wᵀ [rows × cout] · grad_b [cout × pix].
                         // SAFETY: w is [cout × rows] read transposed; dst holds rows × pix.
                         let dcol_into = |dst: &mut [T]| unsafe {
-                            mlp::gemm_strided(
+                            gemm::single(
                                 rows,
                                 pix,
                                 g.cout,
@@ -612,7 +510,21 @@ impl Conv2dOp {
                 // strides; dw is [cout × rows], overwritten by the gemm.
                 Ok(unsafe {
                     build_with(g.cout * rows, |d| {
-                        gemm_strided(g.cout, rows, cols, d, rows, 1, false, gt.as_ptr(), cols, 1, col.as_ptr(), 1, cols)
+                        gemm::parallel(
+                            g.cout,
+                            rows,
+                            cols,
+                            d,
+                            rows,
+                            1,
+                            false,
+                            gt.as_ptr(),
+                            cols,
+                            1,
+                            col.as_ptr(),
+                            1,
+                            cols,
+                        )
                     })
                 })
             })?;
@@ -627,7 +539,21 @@ impl Conv2dOp {
                 // [cout × cols]; dcol is [rows × cols], overwritten by the gemm.
                 Ok(unsafe {
                     build_with(rows * cols, |d| {
-                        gemm_strided(rows, cols, g.cout, d, cols, 1, false, ws.as_ptr(), 1, rows, gt.as_ptr(), cols, 1)
+                        gemm::parallel(
+                            rows,
+                            cols,
+                            g.cout,
+                            d,
+                            cols,
+                            1,
+                            false,
+                            ws.as_ptr(),
+                            1,
+                            rows,
+                            gt.as_ptr(),
+                            cols,
+                            1,
+                        )
                     })
                 })
             })?;

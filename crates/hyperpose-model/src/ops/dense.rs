@@ -26,9 +26,9 @@
 use candle_core::{CpuStorage, CustomOp3, Layout, Result as CResult, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use super::conv::with_slice;
-use super::mlp::{gemm_strided, SendPtr};
+use super::gemm::{self, SendPtr};
 use super::profile;
+use super::storage::with_slice;
 
 /// Rows per chunk: a `[256 × 256]` output block (256 KB in f32) stays in L2.
 pub const ROWS: usize = 256;
@@ -74,7 +74,7 @@ impl DenseOp {
                 let xc = &x[(b * q + c * ROWS) * ni..(b * q + c * ROWS + n) * ni];
                 // SAFETY: yc is n×O, xc n×I, and wᵀ is w (O×I) read column-major.
                 unsafe {
-                    gemm_strided(
+                    gemm::single(
                         n,
                         no,
                         ni,
@@ -138,7 +138,7 @@ impl DenseOp {
                         // ∂w [O×I] (+)= dzᵀ [O×n] · x [n×I]; dzᵀ is dz read column-major.
                         // SAFETY: dz holds n×O, xc n×I and dw O×I values, row-major.
                         unsafe {
-                            gemm_strided(
+                            gemm::single(
                                 no,
                                 ni,
                                 n,
@@ -161,7 +161,7 @@ impl DenseOp {
                             // SAFETY: dx has nb·q×I values; rows r0..r0+n are written by this
                             // task only.
                             unsafe {
-                                gemm_strided(
+                                gemm::single(
                                     n,
                                     ni,
                                     no,

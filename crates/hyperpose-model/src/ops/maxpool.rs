@@ -12,8 +12,8 @@ use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp1, DType, Error, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::ops::conv::{cpu_slice, from_vec, with_slice, zero};
 use crate::ops::profile;
+use crate::ops::storage::{cpu_slice, from_vec, with_slice, zero};
 
 struct MaxPoolOp {
     kernel: usize,

@@ -26,8 +26,9 @@ use std::sync::Mutex;
 use candle_core::{CpuStorage, CustomOp3, Layout, Result as CResult, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use super::conv::with_slice;
+use super::gemm::{self, SendPtr};
 use super::profile;
+use super::storage::with_slice;
 
 /// Queries per chunk: the `[C×H]` hidden buffer (256 × 256 floats, 256 KB) stays in L2.
 pub const CHUNK: usize = 256;
@@ -59,51 +60,6 @@ struct GeneratedMlpOp {
     h: usize,
     /// `[B, Q, H]` bytes, 1 where the hidden pre-activation is positive.
     mask: Mutex<Option<Vec<u8>>>,
-}
-
-/// `c [m×n] (+)= a · b` with explicit (row, column) strides (`c`'s columns are adjacent),
-/// single-threaded.
-///
-/// # Safety
-/// The pointers with their strides must cover `m×k`, `k×n` and `m×n` matrices.
-#[allow(clippy::too_many_arguments)]
-pub(crate) unsafe fn gemm_strided<T: Copy + 'static>(
-    m: usize,
-    n: usize,
-    k: usize,
-    c: *mut T,
-    c_rs: isize,
-    a: *const T,
-    a_rs: isize,
-    a_cs: isize,
-    b: *const T,
-    b_rs: isize,
-    b_cs: isize,
-    accumulate: bool,
-    one: T,
-) {
-    // alpha (the factor of c's old value) is read only when accumulating.
-    gemm::gemm(
-        m,
-        n,
-        k,
-        c,
-        1,
-        c_rs,
-        accumulate,
-        a,
-        a_cs,
-        a_rs,
-        b,
-        b_cs,
-        b_rs,
-        one,
-        one,
-        false,
-        false,
-        false,
-        gemm::Parallelism::None,
-    );
 }
 
 /// Independent partial sums per row (see `density.rs`: one accumulator would serialise the
@@ -200,7 +156,7 @@ impl GeneratedMlpOp {
                     let x = &emb[c * CHUNK * e..(c * CHUNK + n) * e];
                     // SAFETY: x is n×e, w1 is e×h and pre holds at least n×h, all row-major.
                     unsafe {
-                        gemm_strided(
+                        gemm::single(
                             n,
                             h,
                             e,
@@ -258,7 +214,7 @@ impl GeneratedMlpOp {
                         // A [ea×h] (+)= xgᵀ [ea×n] · mf [n×h]; xgᵀ is xg read column-major.
                         // SAFETY: xg holds n×ea, mf n×h and a ea×h values, row-major.
                         unsafe {
-                            gemm_strided(
+                            gemm::single(
                                 ea,
                                 h,
                                 n,
@@ -335,7 +291,7 @@ impl GeneratedMlpOp {
                     // ∂x [n×e] = G [n×h] · W1ᵀ [h×e]; W1ᵀ is w1 read column-major.
                     // SAFETY: gm holds n×h, w1 e×h and d n×e values, row-major.
                     unsafe {
-                        gemm_strided(
+                        gemm::single(
                             n,
                             e,
                             h,
@@ -472,22 +428,6 @@ struct LinearOp {
     n: usize,
 }
 
-/// A raw pointer that may cross threads: every task writes a disjoint set of columns.
-#[derive(Clone, Copy)]
-pub(crate) struct SendPtr<T>(pub(crate) *mut T);
-// SAFETY: used only to write disjoint elements from rayon tasks (see `LinearOp::forward`).
-unsafe impl<T> Send for SendPtr<T> {}
-// SAFETY: as above.
-unsafe impl<T> Sync for SendPtr<T> {}
-
-impl<T> SendPtr<T> {
-    /// The pointer; a method, so that a closure calling it captures the whole `SendPtr`
-    /// (which is `Sync`) rather than its raw field.
-    pub(crate) fn ptr(&self) -> *mut T {
-        self.0
-    }
-}
-
 impl LinearOp {
     fn forward<T: WithDType>(&self, x: &[T], w: &[T], bias: &[T]) -> Vec<T> {
         let (nb, f, n) = (self.b, self.f, self.n);
@@ -500,7 +440,7 @@ impl LinearOp {
             // SAFETY: y[:, n0..n0+len] (row stride n) is written by this task only; x is
             // nb×f and w's rows n0..n0+len, read as wᵀ (k stride 1, column stride f).
             unsafe {
-                gemm_strided(
+                gemm::single(
                     nb,
                     len,
                     f,
@@ -550,7 +490,7 @@ impl LinearOp {
                 // dyᵀ's rows n0..n0+len are dy's columns (row stride 1, column stride n); x
                 // is nb×f.
                 unsafe {
-                    gemm_strided(
+                    gemm::single(
                         len,
                         f,
                         nb,
@@ -580,7 +520,7 @@ impl LinearOp {
                 // SAFETY: dx is nb×f; dy[:, n0..n0+len] (row stride n) and w's rows
                 // n0..n0+len (len×f) are in bounds.
                 unsafe {
-                    gemm_strided(
+                    gemm::single(
                         nb,
                         f,
                         len,

@@ -19,9 +19,11 @@ use crate::config::Kernels;
 pub mod bn;
 pub mod conv;
 pub mod dense;
+pub(crate) mod gemm;
 pub mod maxpool;
 pub mod mlp;
 pub mod profile;
+pub(crate) mod storage;
 
 /// Whether the fused CPU kernels apply to `t` under `kernels`.
 pub fn fused(kernels: Kernels, t: &Tensor) -> bool {
@@ -42,7 +44,7 @@ pub(crate) fn cpu_fwd3<O: Forward3>(
     name: &str,
     [(s1, l1), (s2, l2), (s3, l3)]: [(&CpuStorage, &Layout); 3],
 ) -> candle_core::Result<CpuStorage> {
-    use conv::cpu_slice;
+    use storage::cpu_slice;
     Ok(match s1 {
         CpuStorage::F32(_) => CpuStorage::F32(op.forward3::<f32>(
             cpu_slice(s1, l1, name)?,

@@ -6,6 +6,20 @@
 //! figures: the same renders (cached by their specification), the same backbone, batch and
 //! queries for every head, a schedule planned to end at the budget
 //! ([`hyperpose_model::budget`]), and the evaluation code of `hyperpose eval`.
+//!
+//! As a library: [`QualityConfig`] is the protocol as plain data and [`run_benchmark`] runs it;
+//! the command only turns its flags into the config ([`QualityConfig::from_args`]).
+//!
+//! ```no_run
+//! use hyperpose_cli::quality::{run_benchmark, HeadArg, QualityConfig};
+//! // The real benchmark's settings, written to runs/quality, HyperPosePDF only, 5 minutes.
+//! let mut cfg = QualityConfig::smoke(std::path::Path::new("runs/quality"))?;
+//! cfg.heads = vec![HeadArg::Hyper];
+//! cfg.budget_seconds = 300.0;
+//! let outcome = run_benchmark(&cfg)?;
+//! println!("{}", outcome.doc["hyper"]["mean"]["log_likelihood"]);
+//! # Ok::<(), anyhow::Error>(())
+//! ```
 
 use anyhow::{bail, Context, Result};
 use hyperpose_data::symsol::{write_tfds, WriteSpec, TEST_INDEX_OFFSET};
@@ -19,7 +33,8 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use super::eval::{check_grid_level, write_atomic, LikelihoodArg, SplitArg};
+use crate::common::{check_grid_level, write_atomic};
+use crate::eval::LikelihoodArg;
 
 /// Which benchmark.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -196,37 +211,96 @@ pub struct Args {
     pub profile: bool,
 }
 
-/// Everything a run depends on, after defaults and --smoke are applied.
+/// The whole benchmark as plain data: what `bench quality`'s flags become after defaults and
+/// `--smoke` are applied ([`QualityConfig::from_args`]), and what [`run_benchmark`] runs. Build
+/// it from flags, or start from [`QualityConfig::smoke`] and change fields.
 #[derive(Debug, Clone)]
-struct Protocol {
-    suite: Suite,
-    heads: Vec<HeadArg>,
-    base: TrainConfig,
-    from_config: bool,
-    embedding: Option<EmbeddingArg>,
-    budget_seconds: f64,
-    iterations: Option<u64>,
+pub struct QualityConfig {
+    /// SYMSOL I (one model for five solids) or II (one model per marked solid).
+    pub suite: Suite,
+    /// The heads to train, one after the other, each with the full budget.
+    pub heads: Vec<HeadArg>,
+    /// Training settings every run starts from (the protocol's, or a `--config` file's).
+    pub base: TrainConfig,
+    /// `base` came from a configuration file (its embedding and head width are kept).
+    pub from_config: bool,
+    /// The `--config` file, recorded in the JSON.
+    pub config_file: Option<PathBuf>,
+    /// The rotation embedding of every head, when set.
+    pub embedding: Option<EmbeddingArg>,
+    /// Wall-clock training budget per model.
+    pub budget_seconds: f64,
+    /// A fixed iteration count instead of the plan (still stopped at the budget).
+    pub iterations: Option<u64>,
     /// Upper bound on planned iterations (--smoke).
-    max_iterations: Option<u64>,
+    pub max_iterations: Option<u64>,
     /// Budget checks (and checkpoints) per run.
-    chunks: u64,
-    smoke: bool,
-    profile: bool,
-    train_per_shape: usize,
-    test_per_shape: usize,
-    train_seed: u64,
-    test_seed: u64,
-    grid_level: u32,
-    plot_level: u32,
-    data_dir: PathBuf,
-    probe_steps: usize,
+    pub chunks: u64,
+    /// A smoke run: tiny everything, numbers that mean nothing.
+    pub smoke: bool,
+    /// Write each run's step profile (`profile.jsonl`).
+    pub profile: bool,
+    /// Training renders per shape.
+    pub train_per_shape: usize,
+    /// Test renders per shape.
+    pub test_per_shape: usize,
+    /// Seed of the training renders.
+    pub train_seed: u64,
+    /// Seed of the test renders (differs from `train_seed`).
+    pub test_seed: u64,
+    /// Evaluation grid level.
+    pub grid_level: u32,
+    /// Grid level of the distribution plots.
+    pub plot_level: u32,
+    /// Where the renders are cached.
+    pub data_dir: PathBuf,
+    /// Training steps the planner times before each run.
+    pub probe_steps: usize,
+    /// The output folder.
+    pub out: PathBuf,
+    /// Replace an existing output folder of the benchmark (its render cache is kept).
+    pub force: bool,
+    /// No progress messages.
+    pub quiet: bool,
+}
+
+/// What [`run_benchmark`] wrote.
+#[derive(Debug, Clone)]
+pub struct QualityOutcome {
+    /// The JSON document (also at `json`).
+    pub doc: Value,
+    /// `symsol-lite.json` (or `symsol2-lite.json`).
+    pub json: PathBuf,
+    /// The Markdown table and figures.
+    pub markdown: PathBuf,
+    /// Wall-clock minutes of the whole benchmark.
+    pub minutes: f64,
 }
 
 /// Iterations of a --smoke run (the probe still plans, then this caps it).
 const SMOKE_ITERATIONS: u64 = 20;
 
+impl QualityConfig {
+    /// The `--smoke` protocol of both heads writing to `out`: seconds of work, numbers that mean
+    /// nothing, every step of the real benchmark.
+    pub fn smoke(out: &Path) -> Result<QualityConfig> {
+        #[derive(clap::Parser)]
+        struct Flags {
+            #[command(flatten)]
+            args: Args,
+        }
+        let flags = <Flags as clap::Parser>::try_parse_from(["quality", "--smoke", "--quiet"])?;
+        QualityConfig::from_args(&Args { out: out.to_path_buf(), ..flags.args })
+    }
+
+    /// Checks the flags and fills in the protocol.
+    pub fn from_args(args: &Args) -> Result<QualityConfig> {
+        protocol(args)
+    }
+}
+
 /// Checks the flags and fills in the protocol.
-fn protocol(args: &Args) -> Result<Protocol> {
+fn protocol(args: &Args) -> Result<QualityConfig> {
     if !(args.minutes.is_finite() && args.minutes > 0.0) {
         bail!("--minutes must be a positive number, got {}", args.minutes);
     }
@@ -283,11 +357,15 @@ fn protocol(args: &Args) -> Result<Protocol> {
             args.test_seed
         )),
     };
-    Ok(Protocol {
+    Ok(QualityConfig {
         suite: args.suite,
         heads,
         base,
         from_config: args.config.is_some(),
+        config_file: args.config.clone(),
+        out: args.out.clone(),
+        force: args.force,
+        quiet: args.quiet,
         embedding: args.embedding,
         budget_seconds: minutes * 60.0,
         iterations,
@@ -309,7 +387,7 @@ fn protocol(args: &Args) -> Result<Protocol> {
 }
 
 /// The training configuration of one model.
-fn run_config(p: &Protocol, head: HeadArg, shapes: &[Shape], data: &Path) -> TrainConfig {
+fn run_config(p: &QualityConfig, head: HeadArg, shapes: &[Shape], data: &Path) -> TrainConfig {
     let mut cfg = p.base.clone();
     match head {
         HeadArg::Hyper => {
@@ -384,7 +462,7 @@ const DATA_SPEC_FILE: &str = "hyperpose-quality-data.json";
 
 /// Renders the train and test splits into `dir` (TFDS layout) unless it already holds
 /// exactly these renders.
-fn prepare_data(p: &Protocol, say: &dyn Fn(String)) -> Result<()> {
+fn prepare_data(p: &QualityConfig, say: &dyn Fn(String)) -> Result<()> {
     let shapes = p.suite.shapes();
     let spec = json!({
         "shapes": shapes.iter().map(|s| s.name()).collect::<Vec<_>>(),
@@ -486,14 +564,14 @@ struct RunResult {
     budget: BudgetSummary,
     probe_seconds_per_step: Option<f64>,
     eval: Value,
-    plots: Vec<super::demo::PlotFile>,
+    plots: Vec<crate::demo::PlotFile>,
     /// The run's whole training configuration, recorded in the JSON.
     config: TrainConfig,
 }
 
 /// Trains, evaluates and plots one model.
 fn run_one(
-    p: &Protocol,
+    p: &QualityConfig,
     head: HeadArg,
     shapes: &[Shape],
     out: &Path,
@@ -528,7 +606,7 @@ fn run_one(
         cfg.model.head,
         cfg.model.embedding
     ));
-    super::train::record_invocation(&dir)?;
+    crate::train::record_invocation(&dir)?;
     hyperpose_model::ops::profile::enable(p.profile);
     let _ = hyperpose_model::ops::profile::take();
     let summary = train_within(
@@ -543,8 +621,8 @@ fn run_one(
     if p.profile {
         hyperpose_model::ops::profile::enable(false);
         let text: String =
-            super::train::profile_lines(summary.steps, summary.seconds).iter().map(|l| format!("{l}\n")).collect();
-        super::eval::write_atomic(&dir.join("profile.jsonl"), text.as_bytes())?;
+            crate::train::profile_lines(summary.steps, summary.seconds).iter().map(|l| format!("{l}\n")).collect();
+        crate::common::write_atomic(&dir.join("profile.jsonl"), text.as_bytes())?;
     }
     if summary.stopped_at_budget {
         say(format!(
@@ -561,10 +639,14 @@ fn run_one(
         HopfGrid::size_of_level(p.grid_level)
     ));
     let eval_path = dir.join("eval.json");
-    super::eval::run(super::eval::Args {
+    crate::eval::run(crate::eval::Args {
         checkpoint: dir.clone(),
         data: Some(p.data_dir.clone()),
-        split: SplitArg::Test,
+        data_format: None,
+        split: "test".into(),
+        classes: None,
+        objects: None,
+        min_visib: None,
         grid_level: p.grid_level,
         shapes: Some(shapes.iter().map(|s| s.name()).collect::<Vec<_>>().join(",")),
         // Exactly the test split; given, it also sizes eval's ETA (its estimate assumes the
@@ -574,6 +656,7 @@ fn run_one(
         likelihood: LikelihoodArg::Exact,
         refine: false,
         plots: Vec::new(),
+        device: "cpu".into(),
         out: eval_path.clone(),
         // Its progress lines (with ETA) matter: a level-5 IPDF evaluation takes an hour.
         quiet,
@@ -585,7 +668,7 @@ fn run_one(
     .with_context(|| format!("{} is not JSON", eval_path.display()))?;
     say(format!("[{label}] drawing distributions"));
     let plots =
-        super::demo::draw_distributions(&dir, &p.data_dir, p.plot_level, shapes, &out.join("plots").join(head.name()))?;
+        crate::demo::draw_distributions(&dir, &p.data_dir, p.plot_level, shapes, &out.join("plots").join(head.name()))?;
     Ok(RunResult {
         head,
         shapes: shapes.to_vec(),
@@ -608,7 +691,7 @@ fn shape_metrics(eval: &Value, shape: &str) -> Result<(f64, f64)> {
 }
 
 /// One head's section of the JSON: per shape, the mean over shapes, and how it trained.
-fn section(p: &Protocol, runs: &[&RunResult], out: &Path) -> Result<Value> {
+fn section(p: &QualityConfig, runs: &[&RunResult], out: &Path) -> Result<Value> {
     let mut s = Map::new();
     let (mut ll_sum, mut spread_sum, mut n) = (0.0, 0.0, 0usize);
     for r in runs {
@@ -713,7 +796,7 @@ const PYTORCH_REFERENCE: [ReferenceRow; 2] = [
 ];
 
 /// The Markdown table (and figure list) of the results.
-fn markdown(p: &Protocol, results: &Value, plots: &[(String, PathBuf)], out: &Path) -> String {
+fn markdown(p: &QualityConfig, results: &Value, plots: &[(String, PathBuf)], out: &Path) -> String {
     let order = p.suite.table_order();
     let mut s = String::new();
     let _ = writeln!(s, "# {} — HyperPosePDF against IPDF at an equal budget\n", p.suite.file_stem());
@@ -797,11 +880,11 @@ fn markdown(p: &Protocol, results: &Value, plots: &[(String, PathBuf)], out: &Pa
     s
 }
 
-/// Runs the benchmark.
-pub fn run(args: Args) -> Result<()> {
-    let p = protocol(&args)?;
-    prepare_out(&args.out, args.force, &p.data_dir)?;
-    let quiet = args.quiet;
+/// Runs the benchmark `p` describes: renders (or reuses) the data, trains and evaluates each
+/// head within its budget, and writes the JSON, the Markdown and the figures into `p.out`.
+pub fn run_benchmark(p: &QualityConfig) -> Result<QualityOutcome> {
+    prepare_out(&p.out, p.force, &p.data_dir)?;
+    let quiet = p.quiet;
     let say = move |msg: String| {
         if !quiet {
             eprintln!("{msg}");
@@ -815,7 +898,7 @@ pub fn run(args: Args) -> Result<()> {
         p.suite.name(),
         p.heads.iter().map(|h| h.name()).collect::<Vec<_>>().join(", "),
         p.budget_seconds / 60.0,
-        if args.smoke { " (smoke: not a result)" } else { "" }
+        if p.smoke { " (smoke: not a result)" } else { "" }
     ));
     if !p.smoke && p.test_per_shape < 50 {
         say(format!(
@@ -823,15 +906,15 @@ pub fn run(args: Args) -> Result<()> {
             p.test_per_shape
         ));
     }
-    prepare_data(&p, &say)?;
+    prepare_data(p, &say)?;
 
     let mut results: Vec<RunResult> = Vec::new();
     for &head in &p.heads {
         match p.suite {
-            Suite::Symsol1 => results.push(run_one(&p, head, p.suite.shapes(), &args.out, quiet, &say)?),
+            Suite::Symsol1 => results.push(run_one(p, head, p.suite.shapes(), &p.out, quiet, &say)?),
             Suite::Symsol2 => {
                 for shape in p.suite.shapes() {
-                    results.push(run_one(&p, head, std::slice::from_ref(shape), &args.out, quiet, &say)?);
+                    results.push(run_one(p, head, std::slice::from_ref(shape), &p.out, quiet, &say)?);
                 }
             }
         }
@@ -840,10 +923,10 @@ pub fn run(args: Args) -> Result<()> {
     let mut doc = Map::new();
     for &head in &p.heads {
         let runs: Vec<&RunResult> = results.iter().filter(|r| r.head == head).collect();
-        doc.insert(head.name().into(), section(&p, &runs, &args.out)?);
+        doc.insert(head.name().into(), section(p, &runs, &p.out)?);
     }
     doc.insert("suite".into(), json!(p.suite.name()));
-    doc.insert("smoke".into(), json!(args.smoke));
+    doc.insert("smoke".into(), json!(p.smoke));
     doc.insert("machine".into(), json!(machine));
     doc.insert("date".into(), json!(date));
     doc.insert("command".into(), json!(std::env::args().collect::<Vec<_>>().join(" ")));
@@ -864,7 +947,7 @@ pub fn run(args: Args) -> Result<()> {
             "likelihood": "exact",
             "budget_minutes": p.budget_seconds / 60.0,
             "data": p.data_dir.display().to_string(),
-            "config": args.config.as_ref().map(|c| c.display().to_string()),
+            "config": p.config_file.as_ref().map(|c| c.display().to_string()),
         }),
     );
     let doc = Value::Object(doc);
@@ -883,30 +966,32 @@ pub fn run(args: Args) -> Result<()> {
         if parts.is_empty() {
             continue;
         }
-        let path = args.out.join("plots").join(format!("{}.png", shape.name()));
+        let path = p.out.join("plots").join(format!("{}.png", shape.name()));
         side_by_side(&parts, &path)?;
         figures.push((shape.name().to_string(), path));
     }
 
     let stem = p.suite.file_stem();
-    let json_path = args.out.join(format!("{stem}.json"));
+    let json_path = p.out.join(format!("{stem}.json"));
     let mut bytes = serde_json::to_vec_pretty(&doc)?;
     bytes.push(b'\n');
     write_atomic(&json_path, &bytes)?;
-    let md_path = args.out.join(format!("{stem}.md"));
-    write_atomic(&md_path, markdown(&p, &doc, &figures, &args.out).as_bytes())?;
+    let md_path = p.out.join(format!("{stem}.md"));
+    write_atomic(&md_path, markdown(p, &doc, &figures, &p.out).as_bytes())?;
 
-    println!(
-        "bench quality finished in {:.1} min: {} and {}",
-        started.elapsed().as_secs_f64() / 60.0,
-        json_path.display(),
-        md_path.display()
-    );
-    for &head in &p.heads {
-        let sec = &doc[head.name()];
+    Ok(QualityOutcome { doc, json: json_path, markdown: md_path, minutes: started.elapsed().as_secs_f64() / 60.0 })
+}
+
+/// `hyperpose bench quality`: the flags into a [`QualityConfig`], [`run_benchmark`], a summary.
+pub fn run(args: Args) -> Result<()> {
+    let o = run_benchmark(&QualityConfig::from_args(&args)?)?;
+    let (doc, json_path, md_path) = (&o.doc, &o.json, &o.markdown);
+    println!("bench quality finished in {:.1} min: {} and {}", o.minutes, json_path.display(), md_path.display());
+    for head in doc_heads(doc) {
+        let sec = &doc[head];
         println!(
             "  {:5}  avg LL {:.2}, spread {:.1}°, {} steps at {:.3} s/step{}",
-            head.name(),
+            head,
             sec["mean"]["log_likelihood"].as_f64().unwrap_or(f64::NAN),
             sec["mean"]["spread_deg"].as_f64().unwrap_or(f64::NAN),
             sec["steps"].as_u64().unwrap_or(0),
@@ -917,9 +1002,30 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
+/// The head sections of a benchmark document, in the order they were run.
+fn doc_heads(doc: &Value) -> impl Iterator<Item = &str> {
+    ["hyper", "ipdf"].into_iter().filter(|h| doc.get(*h).is_some())
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_smoke_protocol_runs_as_a_library_call() {
+        let dir = tempfile::tempdir().unwrap();
+        let mut cfg = QualityConfig::smoke(&dir.path().join("out")).unwrap();
+        assert!(cfg.smoke && cfg.quiet && cfg.grid_level == 2);
+        cfg.heads = vec![HeadArg::Hyper];
+        let o = run_benchmark(&cfg).unwrap();
+        assert!(o.json.is_file() && o.markdown.is_file());
+        let written: Value = serde_json::from_slice(&std::fs::read(&o.json).unwrap()).unwrap();
+        assert_eq!(written["hyper"]["steps"], o.doc["hyper"]["steps"]);
+        assert_eq!(written["protocol"], o.doc["protocol"]);
+        assert!(o.doc["hyper"]["mean"]["log_likelihood"].as_f64().unwrap().is_finite());
+        assert!(o.doc.get("ipdf").is_none());
+        assert_eq!(o.doc["smoke"], true);
+    }
 
     #[test]
     fn heads_parse_and_reject_unknown_names() {

@@ -1,7 +1,7 @@
 //! `hyperpose plot`: figures as PNG or SVG — IPDF's distribution plot (of a model's
 //! prediction, or of a saved log density), the Hopf grid itself, and training curves.
 
-use crate::cmd::eval::{check_grid_level, image_features, load_checkpoint};
+use crate::common::{check_grid_level, image_features, load_checkpoint};
 use anyhow::{bail, Context, Result};
 use hyperpose_data::pascal3d::load_image;
 use hyperpose_viz::Figure as _;
@@ -12,6 +12,7 @@ use std::path::{Path, PathBuf};
 /// Draw figures: distributions over rotations (IPDF's Mollweide plot), the grid, training curves.
 #[derive(clap::Args, Debug)]
 pub struct Args {
+    /// Which figure.
     #[command(subcommand)]
     pub command: PlotCommand,
 }
@@ -76,6 +77,7 @@ pub struct GridArgs {
     /// Grid level, 0 to 6 (72·8^level rotations; 1: 576, 2: 4 608).
     #[arg(long, default_value_t = 1)]
     pub level: u32,
+    /// The map's look.
     #[command(flatten)]
     pub map: MapOptions,
 }
@@ -107,6 +109,7 @@ pub struct DistributionArgs {
     /// Grid level of the evaluated density, 0 to 6 (4: 294 912 rotations).
     #[arg(long, default_value_t = 4)]
     pub grid_level: u32,
+    /// The map's look.
     #[command(flatten)]
     pub map: MapOptions,
 }
@@ -126,6 +129,7 @@ pub struct DensityArgs {
     /// Ground-truth rotations, .npy float32/float64 `[M, 3, 3]` or `[3, 3]`, drawn as rings.
     #[arg(long)]
     pub truth: Option<PathBuf>,
+    /// The map's look.
     #[command(flatten)]
     pub map: MapOptions,
 }

@@ -3,9 +3,8 @@
 use anyhow::{bail, Context, Result};
 use hyperpose_model::checkpoint::atomic_write_with;
 use hyperpose_model::ModelError;
-use npyz::WriterBuilder;
 use so3_grid::{HopfGrid, MAX_LEVEL};
-use std::io::BufWriter;
+use std::io::Write;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
@@ -75,21 +74,53 @@ pub fn run(args: Args) -> Result<()> {
     Ok(())
 }
 
+/// The `.npy` header `numpy.save` writes for a C-order `[n, 3, 3]` array of `descr`: format
+/// 1.0, the dictionary padded with spaces and a newline so that the data starts at a multiple
+/// of 64 bytes.
+fn npy_header(descr: &str, n: usize) -> Vec<u8> {
+    let dict = format!("{{'descr': '{descr}', 'fortran_order': False, 'shape': ({n}, 3, 3), }}");
+    let pad = (64 - (10 + dict.len() + 1) % 64) % 64;
+    let mut h = b"\x93NUMPY\x01\x00".to_vec();
+    h.extend_from_slice(&u16::try_from(dict.len() + pad + 1).expect("a short header").to_le_bytes());
+    h.extend_from_slice(dict.as_bytes());
+    h.extend(std::iter::repeat_n(b' ', pad));
+    h.push(b'\n');
+    h
+}
+
+/// A float type as `.npy` stores it.
+trait NpyFloat: bytemuck::Pod {
+    /// NumPy's little-endian type string.
+    const DESCR: &'static str;
+}
+
+impl NpyFloat for f64 {
+    const DESCR: &'static str = "<f8";
+}
+
+impl NpyFloat for f32 {
+    const DESCR: &'static str = "<f4";
+}
+
 /// Writes `[n, 3, 3]` values to `path` through a sibling temporary file (fsynced, then
-/// renamed), so that a failure never leaves a truncated array behind.
-fn write_npy<T: npyz::Serialize + npyz::AutoSerialize + Copy>(path: &Path, n: usize, data: &[T]) -> Result<()> {
+/// renamed), so that a failure never leaves a truncated array behind. The values go out as one
+/// write of the buffer itself (no per-element encoding): the level-5 grid's 170 MB then take
+/// about as long as copying the file.
+fn write_npy<T: NpyFloat>(path: &Path, n: usize, data: &[T]) -> Result<()> {
     atomic_write_with(path, |tmp| {
         let io = |e| ModelError::io(tmp, e);
-        let mut out = BufWriter::with_capacity(1 << 20, std::fs::File::create(tmp).map_err(io)?);
-        let mut writer = npyz::WriteOptions::new()
-            .default_dtype()
-            .shape(&[n as u64, 3, 3])
-            .writer(&mut out)
-            .begin_nd()
-            .map_err(io)?;
-        writer.extend(data.iter().copied()).map_err(io)?;
-        writer.finish().map_err(io)?;
-        out.into_inner().map_err(|e| io(e.into_error()))?;
+        let mut out = std::fs::File::create(tmp).map_err(io)?;
+        out.write_all(&npy_header(T::DESCR, n)).map_err(io)?;
+        if cfg!(target_endian = "little") {
+            out.write_all(bytemuck::cast_slice(data)).map_err(io)?;
+        } else {
+            // .npy says little-endian; swap a chunk at a time.
+            for chunk in data.chunks(1 << 16) {
+                let mut bytes: Vec<u8> = bytemuck::cast_slice(chunk).to_vec();
+                bytes.chunks_exact_mut(std::mem::size_of::<T>()).for_each(<[u8]>::reverse);
+                out.write_all(&bytes).map_err(io)?;
+            }
+        }
         Ok(())
     })
     .with_context(|| format!("cannot write the grid to {}", path.display()))

@@ -15,13 +15,31 @@ pub struct Args {
     /// TOML configuration (see configs/); flags below override it. Default: built-in defaults.
     #[arg(long)]
     pub config: Option<PathBuf>,
-    /// Dataset: a SYMSOL TFDS/raw folder or zip, or a Pascal3D+ root (with --data-format
-    /// pascal3d). Default: synthetic SYMSOL rendered on the fly.
+    /// Dataset: a SYMSOL TFDS/raw folder or zip, a Pascal3D+ root, a folder with
+    /// annotations.jsonl (your own objects) or a BOP dataset; say which with --data-format.
+    /// Default: synthetic SYMSOL rendered on the fly.
     #[arg(long)]
     pub data: Option<PathBuf>,
-    /// What --data holds: symsol or pascal3d. [default: the config's, else symsol]
+    /// What --data holds: symsol, pascal3d, folder or bop. [default: the config's; else folder
+    /// when --data holds annotations.jsonl, otherwise symsol]
     #[arg(long)]
     pub data_format: Option<String>,
+    /// Pascal3D+ classes to train on: `all` or names such as `car,chair`. [default: the
+    /// config's, else all twelve]
+    #[arg(long)]
+    pub classes: Option<String>,
+    /// Folder or BOP objects to train on: names (folder) or ids such as `1,5` (BOP).
+    /// [default: the config's, else all]
+    #[arg(long)]
+    pub objects: Option<String>,
+    /// BOP: the split folder to train on (train_pbr, train_real, …). [default: the config's,
+    /// else the first of train_pbr, train_real, train, train_primesense]
+    #[arg(long)]
+    pub split: Option<String>,
+    /// BOP: keep object instances with at least this visible fraction. [default: the
+    /// config's, else 0.1]
+    #[arg(long, value_name = "FRACTION")]
+    pub min_visib: Option<f64>,
     /// Run folder to create (config, metrics.jsonl, checkpoints).
     #[arg(long, conflicts_with = "resume")]
     pub out: Option<PathBuf>,
@@ -171,12 +189,30 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
     if let Some(d) = &a.data {
         cfg.data = Some(d.clone());
     }
-    if let Some(f) = &a.data_format {
-        cfg.data_format = match f.as_str() {
-            "symsol" => DataFormat::Symsol,
-            "pascal3d" => DataFormat::Pascal3d,
-            other => bail!("--data-format {other}: expected symsol or pascal3d"),
-        };
+    match &a.data_format {
+        Some(f) => {
+            cfg.data_format = DataFormat::from_name(f)
+                .with_context(|| format!("--data-format {f}: expected {}", DataFormat::NAMES))?;
+        }
+        // A folder of one's own objects is recognised by its annotation file.
+        None if a.data.as_deref().is_some_and(hyperpose_data::folder::is_folder_dataset)
+            && cfg.data_format == DataFormat::Symsol =>
+        {
+            cfg.data_format = DataFormat::Folder;
+        }
+        None => {}
+    }
+    if let Some(c) = &a.classes {
+        cfg.classes = hyperpose_data::pascal3d::parse_classes(c).with_context(|| format!("--classes {c}"))?;
+    }
+    if let Some(o) = &a.objects {
+        cfg.objects = crate::common::parse_objects(o)?;
+    }
+    if let Some(s) = &a.split {
+        cfg.data_split = Some(s.clone());
+    }
+    if let Some(v) = a.min_visib {
+        cfg.min_visib_fract = v;
     }
     Ok(())
 }
@@ -297,5 +333,5 @@ pub fn record_invocation(run_dir: &std::path::Path) -> anyhow::Result<()> {
     }
     let mut bytes = serde_json::to_vec_pretty(&info)?;
     bytes.push(b'\n');
-    super::eval::write_atomic(&path, &bytes)
+    crate::common::write_atomic(&path, &bytes)
 }

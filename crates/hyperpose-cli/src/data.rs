@@ -13,6 +13,21 @@ pub enum Dataset {
     Symsol,
     /// Pascal3D+ 1.1 (the folder with Annotations/, Images/, Image_sets/, PASCAL/).
     Pascal3d,
+    /// A folder of your own objects: annotations.jsonl and optional objects.json.
+    Folder,
+    /// A BOP dataset (models/models_info.json and split folders of scenes).
+    Bop,
+}
+
+impl Dataset {
+    fn format(self) -> hyperpose_model::DataFormat {
+        match self {
+            Dataset::Symsol => hyperpose_model::DataFormat::Symsol,
+            Dataset::Pascal3d => hyperpose_model::DataFormat::Pascal3d,
+            Dataset::Folder => hyperpose_model::DataFormat::Folder,
+            Dataset::Bop => hyperpose_model::DataFormat::Bop,
+        }
+    }
 }
 
 /// Output format of `data list`.
@@ -51,12 +66,16 @@ pub struct Args {
 /// `data` subcommands.
 #[derive(clap::Subcommand, Debug)]
 pub enum DataCommand {
-    /// Print one JSON object per example. SYMSOL: {"label", "shape", "rotation" (9 floats,
-    /// row-major), "num_equivalent", "equivalent_sum", "image_sha256" (of the decoded RGB8
-    /// pixels, row-major HWC)}. Pascal3D+: {"class", "image", "bbox", "azimuth", "elevation",
-    /// "theta", "easy", "rotation"}.
+    /// Print one JSON object per example. Every format has {"object" (shape, class or object
+    /// name), "image" (the file, or null inside TFDS records), "bbox" (null without one),
+    /// "rotation" (9 floats, row-major, object to camera), "num_equivalent"}. SYMSOL adds
+    /// "label", "shape", "equivalent_sum" and "image_sha256" (of the decoded RGB8 pixels,
+    /// row-major HWC); Pascal3D+ adds "class", "azimuth", "elevation", "theta" and "easy", and
+    /// its bbox is the annotation's own (1-based pixels [x1, y1, x2, y2]); folder and BOP boxes
+    /// are [x0, y0, x1, y1] in pixel edges.
     List(ListArgs),
-    /// Print the number of examples per split and shape (SYMSOL) or class (Pascal3D+), as JSON.
+    /// Print the number of examples per split and shape (SYMSOL), class (Pascal3D+) or object
+    /// (folder, BOP), as JSON.
     Stats(StatsArgs),
 }
 
@@ -77,6 +96,15 @@ pub struct ListArgs {
     /// Pascal3D+ classes: `all` or names like `car,chair`.
     #[arg(long, default_value = "all")]
     pub classes: String,
+    /// Folder or BOP objects: names (folder) or ids such as `1,5` (BOP). Default: all.
+    #[arg(long)]
+    pub objects: Option<String>,
+    /// BOP: keep object instances with at least this visible fraction.
+    #[arg(long, value_name = "FRACTION", default_value_t = hyperpose_model::config::DEFAULT_MIN_VISIB_FRACT)]
+    pub min_visib: f64,
+    /// BOP: the split folder to list (test, train_pbr, test_primesense, …), overriding --split.
+    #[arg(long)]
+    pub bop_split: Option<String>,
     /// Output format.
     #[arg(long, value_enum, default_value_t = Format::Jsonl)]
     pub format: Format,
@@ -96,6 +124,9 @@ pub struct StatsArgs {
     /// Pascal3D+ classes: `all` or names like `car,chair`.
     #[arg(long, default_value = "all")]
     pub classes: String,
+    /// BOP: keep object instances with at least this visible fraction.
+    #[arg(long, value_name = "FRACTION", default_value_t = hyperpose_model::config::DEFAULT_MIN_VISIB_FRACT)]
+    pub min_visib: f64,
 }
 
 /// Runs a `data` subcommand.
@@ -136,6 +167,28 @@ fn list(a: ListArgs) -> Result<()> {
                 }
             }
         }
+        Dataset::Folder | Dataset::Bop => {
+            let split = match (&a.bop_split, a.dataset) {
+                (Some(s), Dataset::Bop) => s.clone(),
+                (Some(_), _) => anyhow::bail!("--bop-split applies to --dataset bop only"),
+                (None, _) => Split::from(a.split).name().to_string(),
+            };
+            let objects = a.objects.as_deref().map(crate::common::parse_objects).transpose()?.unwrap_or_default();
+            let sel = crate::common::Selection {
+                split: &split,
+                shapes: Vec::new(),
+                classes: Vec::new(),
+                objects,
+                min_visib_fract: a.min_visib,
+            };
+            let source = crate::common::data_source(&a.path, a.dataset.format(), &sel)?;
+            let (instances, _) = hyperpose_data::loader::object_instances(&source)?.expect("a folder or BOP source");
+            for inst in instances.into_iter().take(limit) {
+                if !emit(&mut out, &hyperpose_data::objects::list_record(&inst))? {
+                    return Ok(());
+                }
+            }
+        }
     }
     match out.flush() {
         Err(e) if e.kind() != ErrorKind::BrokenPipe => Err(e).context("writing to stdout"),
@@ -152,6 +205,13 @@ fn stats(a: StatsArgs) -> Result<()> {
             Dataset::Pascal3d => pascal3d::parse_classes(&a.classes)
                 .and_then(|classes| pascal3d::count_classes(&a.path, split, &classes))
                 .map(|c| c.into_iter().map(|(k, n)| (k, n.into())).collect()),
+            Dataset::Folder => hyperpose_data::folder::count_objects(&a.path, split)
+                .map(|c| c.into_iter().map(|(k, n)| (k, n.into())).collect()),
+            Dataset::Bop => {
+                let options = hyperpose_data::bop::BopOptions { min_visib_fract: a.min_visib, ..Default::default() };
+                hyperpose_data::bop::count_objects(&a.path, split.name(), &options)
+                    .map(|c| c.into_iter().map(|(k, n)| (k, n.into())).collect())
+            }
         };
         match counts {
             Ok(mut c) => {

@@ -2,7 +2,7 @@
 //! top-K separated modes, the entropy, an estimate of the number of symmetric modes and,
 //! optionally, the log density over the whole grid as a NumPy array.
 
-use crate::cmd::eval::{check_grid_level, check_output_path, image_features, load_checkpoint, CandleDensity};
+use crate::common::{check_grid_level, check_output_path, image_features, load_checkpoint_on, CandleDensity};
 use anyhow::{anyhow, bail, Context, Result};
 use hyperpose_data::pascal3d::load_image;
 use hyperpose_metrics::{
@@ -46,6 +46,25 @@ pub struct Args {
     /// One JSON object per image on stdout instead of text.
     #[arg(long)]
     pub json: bool,
+    /// Device for the model: cpu or cuda (a `cuda` build).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
+    /// Crop each image to this object box first, exactly as training crops boxed datasets
+    /// (Pascal3D+, folder, BOP): the box enlarged by 1.1667 about its centre, clipped to the
+    /// image, resized to the model's input size. `X0,Y0,X1,Y1` in pixel edges (`0,0,W,H` is the
+    /// whole image; a Pascal3D+ annotation's 1-based `[x1 y1 x2 y2]` is `x1-1,y1-1,x2,y2`).
+    #[arg(long, value_name = "X0,Y0,X1,Y1", value_parser = parse_bbox, allow_hyphen_values = true)]
+    pub bbox: Option<[f64; 4]>,
+}
+
+/// `X0,Y0,X1,Y1` as four numbers.
+pub fn parse_bbox(s: &str) -> Result<[f64; 4], String> {
+    let parts: Vec<&str> = s.split(',').map(str::trim).collect();
+    let values: Vec<f64> = parts.iter().filter_map(|p| p.parse::<f64>().ok()).collect();
+    match values.as_slice() {
+        [a, b, c, d] if parts.len() == 4 => Ok([*a, *b, *c, *d]),
+        _ => Err(format!("expected four numbers X0,Y0,X1,Y1 (pixel edges), got '{s}'")),
+    }
 }
 
 #[derive(Serialize)]
@@ -107,7 +126,20 @@ pub fn run(args: Args) -> Result<()> {
     // Decode everything first: a bad file fails before any work.
     let images =
         args.images.iter().map(|p| load_image(p).context("cannot read an image")).collect::<Result<Vec<_>>>()?;
-    let (model, cfg) = load_checkpoint(&args.checkpoint)?;
+    let (model, cfg) = load_checkpoint_on(&args.checkpoint, &args.device)?;
+    let images = match args.bbox {
+        None => images,
+        Some(b) => args
+            .images
+            .iter()
+            .zip(images)
+            .map(|(path, img)| {
+                hyperpose_data::objects::check_bbox(b, img.width(), img.height())
+                    .map_err(|e| anyhow!("--bbox for {}: {e}", path.display()))?;
+                Ok(hyperpose_data::objects::fit_image(&img, Some(b), cfg.image_size as u32))
+            })
+            .collect::<Result<Vec<_>>>()?,
+    };
     let options = EvalOptions { refine: args.refine.then(RefineOptions::default), ..EvalOptions::default() };
     let evaluator = GridEvaluator::new(HopfGrid::new(args.grid_level)?, options);
     let density_model = CandleDensity(&model);
@@ -135,7 +167,7 @@ pub fn run(args: Args) -> Result<()> {
             write_density(out, &density.log_densities_f32())?;
         }
         if let Some(out) = &args.plot {
-            super::plot::save_density_plot(out, grid, density.logits(), &[], Some(image))?;
+            crate::plot::save_density_plot(out, grid, density.logits(), &[], Some(image))?;
         }
         if args.json {
             println!("{}", serde_json::to_string(&p)?);
@@ -201,12 +233,14 @@ fn write_density(path: &Path, values: &[f32]) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::cmd::eval::tests::{scratch, tiny_run};
+    use crate::eval::tests::{scratch, tiny_run};
 
     fn args(checkpoint: PathBuf, images: Vec<PathBuf>) -> Args {
         Args {
             checkpoint,
             images,
+            bbox: None,
+            device: "cpu".into(),
             grid_level: 1,
             top_k: 3,
             min_separation_deg: 30.0,

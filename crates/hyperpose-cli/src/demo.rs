@@ -14,7 +14,8 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use super::eval::{check_grid_level, image_features, load_checkpoint, write_atomic, LikelihoodArg, SplitArg};
+use crate::common::{check_grid_level, image_features, load_checkpoint, write_atomic};
+use crate::eval::LikelihoodArg;
 
 /// Render, train, evaluate and plot in one command (no data, no network needed).
 ///
@@ -76,7 +77,8 @@ pub fn run(args: Args) -> Result<()> {
     // 1. The held-out test set, in the TFDS layout every command reads.
     let data = args.out.join("data");
     say(format!("[1/5] rendering {} test images per SYMSOL I shape into {}", args.test_per_shape, data.display()));
-    super::render::run(super::render::Args {
+    crate::render::run(crate::render::Args {
+        format: crate::render::RenderFormat::Tfds,
         shapes: "symsol1".into(),
         train: 0,
         test: args.test_per_shape,
@@ -113,7 +115,7 @@ pub fn run(args: Args) -> Result<()> {
         cfg.batch_size,
         cfg.queries
     ));
-    super::train::record_invocation(&args.out)?;
+    crate::train::record_invocation(&args.out)?;
     // A planned run also stops at the budget if the machine is slower than the probe said.
     let budget = planned_step.map(|_| args.minutes * 60.0);
     let summary = train_within(
@@ -135,10 +137,14 @@ pub fn run(args: Args) -> Result<()> {
     // 3. Evaluate on the held-out renders.
     let metrics_json = args.out.join("metrics.json");
     say(format!("[3/5] evaluating on the level-{} grid", args.grid_level));
-    super::eval::run(super::eval::Args {
+    crate::eval::run(crate::eval::Args {
         checkpoint: args.out.clone(),
         data: Some(data.clone()),
-        split: SplitArg::Test,
+        data_format: None,
+        split: "test".into(),
+        classes: None,
+        objects: None,
+        min_visib: None,
         grid_level: args.grid_level,
         shapes: Some("symsol1".into()),
         limit: None,
@@ -146,6 +152,7 @@ pub fn run(args: Args) -> Result<()> {
         likelihood: LikelihoodArg::Exact,
         refine: false,
         plots: Vec::new(),
+        device: "cpu".into(),
         out: metrics_json.clone(),
         quiet: true,
     })
@@ -158,8 +165,8 @@ pub fn run(args: Args) -> Result<()> {
     // 4. Pictures: one distribution per shape, and the training curves.
     say("[4/5] drawing distributions and training curves".into());
     let plots = draw_distributions(&args.out, &data, args.grid_level, &Shape::SYMSOL1, &args.out.join("plots"))?;
-    super::plot::run(super::plot::Args {
-        command: super::plot::PlotCommand::Curves(super::plot::CurvesArgs {
+    crate::plot::run(crate::plot::Args {
+        command: crate::plot::PlotCommand::Curves(crate::plot::CurvesArgs {
             run_dir: args.out.clone(),
             out: Some(args.out.join("curves.png")),
             dpi: 100.0,
@@ -256,7 +263,7 @@ pub(crate) fn draw_distributions(
         let logits = model.logits_on_grid(&features, &grid, &rotations)?;
         let logits = logits.first().context("the model returned no density")?;
         let path = dir.join(format!("{}.png", example.shape.name()));
-        super::plot::save_density_plot(&path, &grid, logits, &example.equivalent, Some(&example.image))?;
+        crate::plot::save_density_plot(&path, &grid, logits, &example.equivalent, Some(&example.image))?;
         files.push(PlotFile { shape: example.shape.name(), path });
         if done.len() == shapes.len() {
             break;

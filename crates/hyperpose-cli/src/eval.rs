@@ -3,42 +3,26 @@
 //! — per shape, as JSON and as a Markdown table in the paper's layout.
 
 use anyhow::{anyhow, bail, Context, Result};
-use candle_core::Tensor;
 use hyperpose_data::render::synthetic_example;
 use hyperpose_data::symsol::parse_shapes;
-use hyperpose_data::{open_examples, DataSource, Example, Shape};
+use hyperpose_data::{open_samples, Sample, Shape};
 use hyperpose_metrics::{
-    AnnotationSet, DensityModel, EvalOptions, GridEvaluator, LikelihoodMode, RefineOptions, Report, ReportBuilder,
+    AnnotationSet, EvalOptions, GridEvaluator, LikelihoodMode, RefineOptions, Report, ReportBuilder,
 };
-use hyperpose_model::density::PreparedImage;
-use hyperpose_model::{Model, ModelError, TrainConfig};
-use indicatif::{ProgressBar, ProgressDrawTarget, ProgressStyle};
+use hyperpose_model::DataFormat;
 use serde::Serialize;
-use so3_grid::{HopfGrid, MAX_LEVEL};
+use so3_grid::HopfGrid;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
+
+use crate::common::{
+    check_grid_level, check_output_path, data_format, data_source, image_features, load_checkpoint_on, parse_objects,
+    progress_bar, write_atomic, CandleDensity, Selection,
+};
 
 /// Offset between the training seed and the seed of held-out synthetic renders, so that
 /// evaluation images are never training images.
 pub const HELD_OUT_SEED_OFFSET: u64 = 0x4845_4C44_4F55_5421;
-
-/// Which split of a dataset.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum SplitArg {
-    /// The training split.
-    Train,
-    /// The test split.
-    Test,
-}
-
-impl From<SplitArg> for hyperpose_data::Split {
-    fn from(s: SplitArg) -> Self {
-        match s {
-            SplitArg::Train => hyperpose_data::Split::Train,
-            SplitArg::Test => hyperpose_data::Split::Test,
-        }
-    }
-}
 
 /// How the log likelihood is taken at the annotations.
 #[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
@@ -64,12 +48,30 @@ pub struct Args {
     /// Run folder written by `hyperpose train` (config, state.json, weights.safetensors).
     #[arg(long)]
     pub checkpoint: PathBuf,
-    /// SYMSOL dataset (TFDS folder, raw folder or zip). Without it: held-out synthetic renders.
+    /// Dataset: SYMSOL (TFDS folder, raw folder or zip), a Pascal3D+ root, a folder with
+    /// annotations.jsonl, or a BOP dataset (say which with --data-format). Without it:
+    /// held-out synthetic renders.
     #[arg(long)]
     pub data: Option<PathBuf>,
-    /// Dataset split.
-    #[arg(long, value_enum, default_value_t = SplitArg::Test)]
-    pub split: SplitArg,
+    /// What --data holds: symsol, pascal3d, folder or bop. [default: folder when --data holds
+    /// annotations.jsonl, else the run's data_format]
+    #[arg(long)]
+    pub data_format: Option<String>,
+    /// Dataset split: train or test; for BOP also a split folder's name (test_primesense, …).
+    /// Pascal3D+'s test split is the common protocol's: VOC2012 val, easy objects only.
+    #[arg(long, default_value = "test")]
+    pub split: String,
+    /// Pascal3D+ classes: `all` or names such as `car,chair`. [default: the run's, else all]
+    #[arg(long)]
+    pub classes: Option<String>,
+    /// Folder or BOP objects: names (folder) or ids such as `1,5` (BOP). [default: the run's,
+    /// else all]
+    #[arg(long)]
+    pub objects: Option<String>,
+    /// BOP: keep object instances with at least this visible fraction. [default: the run's,
+    /// else 0.1]
+    #[arg(long, value_name = "FRACTION")]
+    pub min_visib: Option<f64>,
     /// Evaluation grid level, 0 to 6 (5: 2 359 296 rotations, the SYMSOL protocol).
     #[arg(long, default_value_t = 5)]
     pub grid_level: u32,
@@ -93,6 +95,10 @@ pub struct Args {
     /// (`DIR/0000-cube.png`, …): `--plots DIR N`.
     #[arg(long, num_args = 2, value_names = ["DIR", "N"])]
     pub plots: Vec<String>,
+    /// Device for the model: cpu or cuda (a `cuda` build; the grid's logsumexp and the
+    /// metrics stay on the CPU).
+    #[arg(long, default_value = "cpu")]
+    pub device: String,
     /// Output JSON file (written atomically at the end).
     #[arg(long)]
     pub out: PathBuf,
@@ -109,54 +115,11 @@ struct EvalOutput<'a> {
     grid_level: u32,
     checkpoint: String,
     data: String,
-    split: &'static str,
+    split: String,
     likelihood: LikelihoodMode,
     refine: bool,
     images: usize,
     seconds: f64,
-}
-
-/// The candle model as a [`DensityModel`] whose input is one prepared image (its feature
-/// vector and generated MLP, see [`CandleDensity::prepare`]).
-pub struct CandleDensity<'a>(pub &'a Model);
-
-impl CandleDensity<'_> {
-    /// Prepares one image's features `[1, F]` for the many queries of an evaluation (the
-    /// hypernetwork's MLP is generated once, not per call).
-    pub fn prepare(&self, features: &Tensor) -> Result<PreparedImage> {
-        Ok(self.0.prepare(features)?)
-    }
-}
-
-impl DensityModel for CandleDensity<'_> {
-    type Input = PreparedImage;
-    type Error = ModelError;
-
-    fn logits(&self, image: &PreparedImage, rotations: &[[f32; 9]]) -> Result<Vec<f32>, ModelError> {
-        self.0.prepared_logits_at(image, rotations)
-    }
-
-    fn grid_logits(
-        &self,
-        image: &PreparedImage,
-        grid: &HopfGrid,
-        rotations: &[[f32; 9]],
-    ) -> Result<Vec<f32>, ModelError> {
-        self.0.prepared_logits_on_grid(image, grid, rotations)
-    }
-}
-
-/// Checks a run folder before loading it, for messages that say what is missing.
-pub fn load_checkpoint(dir: &Path) -> Result<(Model, TrainConfig)> {
-    if !dir.is_dir() {
-        bail!("checkpoint {} is not a folder (pass the run folder of `hyperpose train`)", dir.display());
-    }
-    for file in ["state.json", "weights.safetensors"] {
-        if !dir.join(file).is_file() {
-            bail!("checkpoint folder {} has no {file}: is it a finished `hyperpose train` run?", dir.display());
-        }
-    }
-    Model::load(dir).with_context(|| format!("cannot load the checkpoint {}", dir.display()))
 }
 
 /// `--plots DIR N`: the folder (created) and how many images to draw.
@@ -174,56 +137,11 @@ fn parse_plots(values: &[String]) -> Result<Option<(PathBuf, usize)>> {
     }
 }
 
-/// Checks a grid level.
-pub fn check_grid_level(level: u32) -> Result<()> {
-    if level > MAX_LEVEL {
-        bail!("grid level {level} is out of range: use --grid-level 0 to {MAX_LEVEL}");
-    }
-    Ok(())
-}
-
-/// The feature vector of one image, resized as the training loader does (triangle filter
-/// to `size`×`size`, RGB scaled to [0, 1]).
-pub fn image_features(model: &Model, image: &image::RgbImage, size: usize) -> Result<Tensor> {
-    if image.width() == 0 || image.height() == 0 {
-        bail!("image is empty ({}×{})", image.width(), image.height());
-    }
-    let s = size as u32;
-    let resized;
-    let img = if image.width() == s && image.height() == s {
-        image
-    } else {
-        resized = image::imageops::resize(image, s, s, image::imageops::FilterType::Triangle);
-        &resized
-    };
-    let mut buf = vec![0f32; 3 * size * size];
-    hyperpose_data::loader::write_planar(img, &mut buf);
-    let t = model.images_tensor(&buf, 1, size, size)?;
-    Ok(model.features(&t)?)
-}
-
-/// Writes `bytes` to `path` through a sibling temporary file (fsynced, then renamed).
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    hyperpose_model::checkpoint::atomic_write(path, bytes).with_context(|| format!("cannot write {}", path.display()))
-}
-
-/// Fails early (before a long evaluation) if `path` cannot be written.
-pub fn check_output_path(path: &Path) -> Result<()> {
-    if path.is_dir() {
-        bail!("output {} is a folder; give a file name", path.display());
-    }
-    let parent = path.parent().filter(|p| !p.as_os_str().is_empty()).unwrap_or(Path::new("."));
-    if !parent.is_dir() {
-        bail!("cannot write {}: folder {} does not exist", path.display(), parent.display());
-    }
-    Ok(())
-}
-
 /// Runs the evaluation and writes the report.
 pub fn run(args: Args) -> Result<()> {
     check_grid_level(args.grid_level)?;
     check_output_path(&args.out)?;
-    let (model, cfg) = load_checkpoint(&args.checkpoint)?;
+    let (model, cfg) = load_checkpoint_on(&args.checkpoint, &args.device)?;
     let shapes: Vec<Shape> = match &args.shapes {
         Some(spec) => parse_shapes(spec)?,
         None => parse_shapes(&cfg.shapes.join(","))?,
@@ -234,24 +152,60 @@ pub fn run(args: Args) -> Result<()> {
     let size = cfg.image_size;
     let start = Instant::now();
 
-    let (examples, total, data_desc): (Box<dyn Iterator<Item = Result<Example>> + Send>, Option<usize>, String) =
+    let (samples, total, data_desc): (Box<dyn Iterator<Item = Result<Sample>> + Send>, Option<usize>, String) =
         match &args.data {
             Some(path) => {
-                let source =
-                    DataSource::Symsol { path: path.clone(), split: args.split.into(), shapes: shapes.clone() };
-                let it =
-                    open_examples(&source).with_context(|| format!("cannot open the dataset {}", path.display()))?;
-                let total = args.limit.or_else(|| estimated_len(path, args.split.into(), shapes.len()));
-                (Box::new(it.map(|r| r.map_err(anyhow::Error::from))), total, path.display().to_string())
+                let format = data_format(args.data_format.as_deref(), path, cfg.data_format)?;
+                let classes = match &args.classes {
+                    Some(c) => hyperpose_data::pascal3d::parse_classes(c)?,
+                    None if !cfg.classes.is_empty() => cfg.classes.clone(),
+                    None => hyperpose_data::pascal3d::CLASSES.iter().map(|c| c.to_string()).collect(),
+                };
+                // The run's own selection when it trained on this kind of data.
+                let same_kind = format == cfg.data_format;
+                let objects = match &args.objects {
+                    Some(o) => parse_objects(o)?,
+                    None if same_kind => cfg.objects.clone(),
+                    None => Vec::new(),
+                };
+                let min_visib_fract = args.min_visib.unwrap_or(if same_kind {
+                    cfg.min_visib_fract
+                } else {
+                    hyperpose_model::config::DEFAULT_MIN_VISIB_FRACT
+                });
+                let sel = Selection { split: &args.split, shapes: shapes.clone(), classes, objects, min_visib_fract };
+                let source = data_source(path, format, &sel)?;
+                // Every data error names its file already.
+                let (it, n) = open_samples(&source, Some(size as u32))?;
+                let total = args
+                    .limit
+                    .map_or(n, |l| Some(n.map_or(l, |n| n.min(l))))
+                    .or_else(|| args.split.parse().ok().and_then(|split| estimated_len(path, split, shapes.len())));
+                let desc = match format {
+                    DataFormat::Symsol => path.display().to_string(),
+                    f => format!("{} ({})", path.display(), f.name()),
+                };
+                (Box::new(it.map(|r| r.map_err(anyhow::Error::from))), total, desc)
             }
             None => {
+                if args.data_format.is_some() {
+                    bail!("--data-format needs --data");
+                }
                 let seed = cfg.seed.wrapping_add(HELD_OUT_SEED_OFFSET);
                 let n = shapes.len() * args.synthetic_per_shape;
                 let n = args.limit.map_or(n, |l| l.min(n));
                 let shapes = shapes.clone();
                 let it = (0..n).map(move |i| {
                     let shape = shapes[i % shapes.len()];
-                    Ok(synthetic_example(shape, seed, (i / shapes.len()) as u64, size as u32))
+                    let ex = synthetic_example(shape, seed, (i / shapes.len()) as u64, size as u32);
+                    Ok(Sample {
+                        class: shape.name().to_string(),
+                        image: ex.image,
+                        rotation: ex.rotation,
+                        equivalent: ex.equivalent,
+                        image_path: None,
+                        bbox: None,
+                    })
                 });
                 (Box::new(it), Some(n), format!("synthetic (held-out seed {seed})"))
             }
@@ -268,23 +222,23 @@ pub fn run(args: Args) -> Result<()> {
     let plain = !args.quiet && !std::io::IsTerminal::is_terminal(&std::io::stderr());
     let plain_every = total.map_or(10, |n| (n / 10).max(1));
     let mut builder = ReportBuilder::new();
-    for (i, example) in examples.enumerate() {
+    for (i, example) in samples.enumerate() {
         if args.limit.is_some_and(|l| i >= l) {
             break;
         }
         let ex = example.with_context(|| format!("cannot read example {i}"))?;
-        let what = || format!("example {i} ({})", ex.shape.name());
+        let what = || format!("example {i} ({})", ex.class);
         let features = density.prepare(&image_features(&model, &ex.image, size).with_context(what)?)?;
         let annotations = AnnotationSet::new(ex.equivalent.clone()).map_err(anyhow::Error::from).with_context(what)?;
         let (m, grid_density) = evaluator
             .evaluate_with_density(&density, &features, &annotations)
             .map_err(|e| anyhow!("{e}"))
             .with_context(what)?;
-        builder.add(ex.shape.name(), m);
+        builder.add(&ex.class, m);
         if let Some((dir, n)) = &plots {
             if i < *n {
-                let path = dir.join(format!("{i:04}-{}.png", ex.shape.name()));
-                super::plot::save_density_plot(
+                let path = dir.join(format!("{i:04}-{}.png", ex.class));
+                crate::plot::save_density_plot(
                     &path,
                     evaluator.grid(),
                     grid_density.logits(),
@@ -322,7 +276,7 @@ pub fn run(args: Args) -> Result<()> {
         grid_level: args.grid_level,
         checkpoint: args.checkpoint.display().to_string(),
         data: data_desc,
-        split: hyperpose_data::Split::from(args.split).name(),
+        split: args.split.clone(),
         likelihood: options.likelihood,
         refine: args.refine,
         images: builder.len(),
@@ -354,29 +308,11 @@ fn estimated_len(path: &Path, split: hyperpose_data::Split, shapes: usize) -> Op
     Some((all * shapes).div_ceil(Shape::ALL.len()))
 }
 
-/// A bar with ETA when the count is known, a counter with rate otherwise; hidden when quiet.
-pub fn progress_bar(total: Option<usize>, quiet: bool) -> ProgressBar {
-    let bar = match total {
-        Some(n) => ProgressBar::new(n as u64).with_style(
-            ProgressStyle::with_template("{bar:40} {pos}/{len} images [{elapsed_precise} < {eta_precise}, {per_sec}]")
-                .expect("valid template"),
-        ),
-        None => ProgressBar::new_spinner().with_style(
-            ProgressStyle::with_template("{spinner} {pos} images [{elapsed_precise}, {per_sec}]")
-                .expect("valid template"),
-        ),
-    };
-    if quiet {
-        bar.set_draw_target(ProgressDrawTarget::hidden());
-    }
-    bar
-}
-
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
     use hyperpose_model::train::Trainer;
-    use hyperpose_model::{HeadConfig, ModelConfig};
+    use hyperpose_model::{HeadConfig, ModelConfig, TrainConfig};
 
     /// A fresh scratch folder.
     pub(crate) fn scratch(name: &str) -> PathBuf {
@@ -404,7 +340,11 @@ pub(crate) mod tests {
         Args {
             checkpoint,
             data: None,
-            split: SplitArg::Test,
+            data_format: None,
+            split: "test".into(),
+            classes: None,
+            objects: None,
+            min_visib: None,
             grid_level: 1,
             shapes: None,
             limit: None,
@@ -412,6 +352,7 @@ pub(crate) mod tests {
             likelihood: LikelihoodArg::Exact,
             refine: false,
             plots: Vec::new(),
+            device: "cpu".into(),
             out,
             quiet: true,
         }

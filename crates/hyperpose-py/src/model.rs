@@ -1,0 +1,350 @@
+//! `hyperpose.Model`: a trained run over images given as arrays or files.
+
+use std::path::{Path, PathBuf};
+
+use hyperpose_metrics::{top_modes, GridDensity};
+use hyperpose_model::predict::Predictor;
+use numpy::{PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
+use pyo3::exceptions::{PyFileNotFoundError, PyValueError};
+use pyo3::prelude::*;
+use pyo3::types::{PyDict, PyList, PyString, PyTuple};
+use so3_grid::{HopfGrid, Rotation3};
+
+use crate::arrays::{f32_output, float_output, with_tail, Dtype, FloatArray, Rotations};
+use crate::rotations::cached_grid;
+
+/// Images as given: one or a batch.
+struct Images {
+    images: Vec<image::RgbImage>,
+    /// Where each came from, for messages.
+    names: Vec<String>,
+    single: bool,
+}
+
+fn is_path(obj: &Bound<'_, PyAny>) -> bool {
+    obj.is_instance_of::<PyString>() || obj.hasattr("__fspath__").unwrap_or(false)
+}
+
+fn load_file(obj: &Bound<'_, PyAny>) -> PyResult<(image::RgbImage, String)> {
+    let path: PathBuf = obj.extract()?;
+    if !path.is_file() {
+        return Err(PyFileNotFoundError::new_err(format!("image {}: no such file", path.display())));
+    }
+    let img = hyperpose_data::pascal3d::load_image(&path).map_err(|e| PyValueError::new_err(e.to_string()))?;
+    Ok((img, path.display().to_string()))
+}
+
+/// `[H, W, 3]` uint8 as an image (copied into the image's own buffer).
+fn from_array(obj: &Bound<'_, PyAny>, what: &str) -> PyResult<Vec<image::RgbImage>> {
+    let Ok(a) = obj.cast::<PyArrayDyn<u8>>() else {
+        let dtype = obj.getattr("dtype").map(|d| d.to_string()).unwrap_or_else(|_| obj.get_type().to_string());
+        return Err(PyValueError::new_err(format!(
+            "{what}: expected uint8 RGB images [H, W, 3] or [B, H, W, 3] or file paths, got {dtype}"
+        )));
+    };
+    let shape = a.shape().to_vec();
+    let (b, h, w) = match shape[..] {
+        [h, w, 3] => (1, h, w),
+        [b, h, w, 3] => (b, h, w),
+        _ => {
+            return Err(PyValueError::new_err(format!(
+                "{what}: expected uint8 RGB images [H, W, 3] or [B, H, W, 3], got shape {shape:?}"
+            )))
+        }
+    };
+    if h == 0 || w == 0 {
+        return Err(PyValueError::new_err(format!("{what}: images are empty ({w}×{h})")));
+    }
+    let r = a.try_readonly().map_err(|e| PyValueError::new_err(format!("{what}: {e}")))?;
+    let pixels: Vec<u8> = match r.as_slice() {
+        Ok(s) => s.to_vec(),
+        Err(_) => r.as_array().iter().copied().collect(),
+    };
+    let size = h * w * 3;
+    Ok(pixels
+        .chunks_exact(size)
+        .take(b)
+        .map(|p| image::RgbImage::from_raw(w as u32, h as u32, p.to_vec()).expect("the buffer holds H·W·3 bytes"))
+        .collect())
+}
+
+fn images(obj: &Bound<'_, PyAny>) -> PyResult<Images> {
+    if is_path(obj) {
+        let (img, name) = load_file(obj)?;
+        return Ok(Images { images: vec![img], names: vec![name], single: true });
+    }
+    if obj.is_instance_of::<PyList>() || obj.is_instance_of::<PyTuple>() {
+        let mut out = Images { images: Vec::new(), names: Vec::new(), single: false };
+        for (i, item) in obj.try_iter()?.enumerate() {
+            let item = item?;
+            if is_path(&item) {
+                let (img, name) = load_file(&item)?;
+                out.images.push(img);
+                out.names.push(name);
+            } else {
+                let mut imgs = from_array(&item, &format!("images[{i}]"))?;
+                if imgs.len() != 1 {
+                    return Err(PyValueError::new_err(format!("images[{i}]: a list holds single images [H, W, 3]")));
+                }
+                out.images.push(imgs.remove(0));
+                out.names.push(format!("images[{i}]"));
+            }
+        }
+        if out.images.is_empty() {
+            return Err(PyValueError::new_err("images: the list is empty"));
+        }
+        return Ok(out);
+    }
+    let single = obj.getattr("ndim").and_then(|n| n.extract::<usize>()).map(|n| n == 3).unwrap_or(false);
+    let imgs = from_array(obj, "images")?;
+    let names = (0..imgs.len()).map(|i| format!("images[{i}]")).collect();
+    Ok(Images { images: imgs, names, single })
+}
+
+/// `None`, one box `[x0, y0, x1, y1]` for every image, or one per image `[B, 4]`.
+fn boxes(obj: Option<&Bound<'_, PyAny>>, imgs: &Images) -> PyResult<Vec<Option<[f64; 4]>>> {
+    let n = imgs.images.len();
+    let Some(obj) = obj.filter(|o| !o.is_none()) else { return Ok(vec![None; n]) };
+    let array = FloatArray::extract(obj, "bbox")?;
+    let v = array.to_f64();
+    let shape = array.shape();
+    let per: Vec<[f64; 4]> = match shape[..] {
+        [4] => vec![[v[0], v[1], v[2], v[3]]; n],
+        [b, 4] if b == n => v.chunks_exact(4).map(|c| [c[0], c[1], c[2], c[3]]).collect(),
+        _ => {
+            return Err(PyValueError::new_err(format!(
+                "bbox: expected [4] or [{n}, 4] (x0, y0, x1, y1 in pixels), got {shape:?}"
+            )))
+        }
+    };
+    per.into_iter()
+        .zip(imgs.images.iter().zip(&imgs.names))
+        .map(|(b, (img, name))| {
+            hyperpose_data::objects::check_bbox(b, img.width(), img.height())
+                .map_err(|e| PyValueError::new_err(format!("bbox for {name}: {e}")))?;
+            Ok(Some(b))
+        })
+        .collect()
+}
+
+/// A trained HyperPose run (the folder `hyperpose train --out` writes), ready to turn images
+/// into log densities over SO(3).
+///
+/// Images are uint8 RGB arrays `[H, W, 3]` or `[B, H, W, 3]`, file paths, or lists of
+/// either; each is preprocessed exactly as training did (the whole image resized, or with
+/// `bbox` the box enlarged by 1.1667, cropped and resized). A single image gives one row,
+/// a batch `[B, ...]`. The GIL is released while the model runs.
+#[pyclass(module = "hyperpose", name = "Model", frozen)]
+pub struct Model {
+    predictor: Predictor,
+    run_dir: PathBuf,
+    device: String,
+}
+
+impl Model {
+    fn prepared(&self, imgs: &Images, bbox: &[Option<[f64; 4]>]) -> Vec<image::RgbImage> {
+        imgs.images.iter().zip(bbox).map(|(img, b)| self.predictor.preprocess(img, *b)).collect()
+    }
+
+    fn grid_densities(
+        &self,
+        py: Python<'_>,
+        crops: &[image::RgbImage],
+        grid: &HopfGrid,
+        names: &[String],
+    ) -> PyResult<Vec<Vec<f32>>> {
+        py.detach(|| {
+            crops
+                .iter()
+                .zip(names)
+                .map(|(c, name)| self.predictor.log_density(c, grid).map_err(|e| format!("{name}: {e}")))
+                .collect::<Result<Vec<_>, String>>()
+        })
+        .map_err(PyValueError::new_err)
+    }
+}
+
+fn rows_output<'py>(py: Python<'py>, rows: Vec<Vec<f32>>, single: bool) -> PyResult<Bound<'py, PyAny>> {
+    let (b, n) = (rows.len(), rows.first().map_or(0, Vec::len));
+    let shape = if single { vec![n] } else { vec![b, n] };
+    f32_output(py, rows.into_iter().flatten().collect(), &shape)
+}
+
+#[pymethods]
+impl Model {
+    /// Loads the run folder `run_dir` onto `device` ("cpu", or "cuda" in a build with CUDA).
+    /// Raises FileNotFoundError when the folder or its state.json / weights.safetensors is
+    /// missing, ValueError when they do not make a model.
+    #[staticmethod]
+    #[pyo3(signature = (run_dir, device = "cpu"))]
+    fn load(py: Python<'_>, run_dir: PathBuf, device: &str) -> PyResult<Model> {
+        if !run_dir.is_dir() {
+            return Err(PyFileNotFoundError::new_err(format!(
+                "run folder {} does not exist (pass the --out folder of `hyperpose train`)",
+                run_dir.display()
+            )));
+        }
+        for file in ["state.json", "weights.safetensors"] {
+            if !run_dir.join(file).is_file() {
+                return Err(PyFileNotFoundError::new_err(format!(
+                    "run folder {} has no {file}: is it a finished `hyperpose train` run?",
+                    run_dir.display()
+                )));
+            }
+        }
+        let dev = hyperpose_model::train::device_for(device).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        let predictor = py
+            .detach(|| Predictor::load(&run_dir, &dev))
+            .map_err(|e| PyValueError::new_err(format!("cannot load the run {}: {e}", run_dir.display())))?;
+        Ok(Model { predictor, run_dir, device: device.to_string() })
+    }
+
+    /// The side in pixels of the square images the model takes.
+    #[getter]
+    fn image_size(&self) -> usize {
+        self.predictor.image_size()
+    }
+
+    /// The run folder.
+    #[getter]
+    fn run_dir(&self) -> &Path {
+        &self.run_dir
+    }
+
+    /// The run's training configuration, as a dict (the run's config.toml and state.json).
+    #[getter]
+    fn config<'py>(&self, py: Python<'py>) -> PyResult<Bound<'py, PyAny>> {
+        let text = serde_json::to_string(self.predictor.config()).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        py.import("json")?.call_method1("loads", (text,))
+    }
+
+    /// Log densities (volume π²) over the grid of `level`, float32: `[N]` for one image,
+    /// `[B, N]` for a batch, in grid index order (`hyperpose.grid(level)`), the same values as
+    /// `hyperpose predict --density-out`.
+    #[pyo3(signature = (images, level = 5, bbox = None))]
+    fn predict<'py>(
+        &self,
+        py: Python<'py>,
+        images: &Bound<'py, PyAny>,
+        level: u32,
+        bbox: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let grid = cached_grid(level)?;
+        let imgs = self::images(images)?;
+        let b = boxes(bbox, &imgs)?;
+        let crops = self.prepared(&imgs, &b);
+        let rows = self.grid_densities(py, &crops, grid, &imgs.names)?;
+        rows_output(py, rows, imgs.single)
+    }
+
+    /// Log densities at any `rotations` (`[M, 3, 3]`, the same for every image), normalised
+    /// over the grid of `level` so that at grid points they equal `predict`'s: `[M]` for one
+    /// image, `[B, M]` for a batch.
+    #[pyo3(signature = (images, rotations, level = 5, bbox = None))]
+    fn log_density<'py>(
+        &self,
+        py: Python<'py>,
+        images: &Bound<'py, PyAny>,
+        rotations: &Bound<'py, PyAny>,
+        level: u32,
+        bbox: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let grid = cached_grid(level)?;
+        let array = FloatArray::extract(rotations, "rotations")?;
+        let r = Rotations::new(&array, "rotations")?;
+        if r.lead.len() != 1 {
+            return Err(PyValueError::new_err(format!("rotations: expected [M, 3, 3], got {:?}", array.shape())));
+        }
+        let rs: Vec<Rotation3<f64>> = r.to_vec();
+        let imgs = self::images(images)?;
+        let b = boxes(bbox, &imgs)?;
+        let crops = self.prepared(&imgs, &b);
+        let rows = py
+            .detach(|| {
+                crops
+                    .iter()
+                    .zip(&imgs.names)
+                    .map(|(c, name)| self.predictor.log_density_at(c, &rs, grid).map_err(|e| format!("{name}: {e}")))
+                    .collect::<Result<Vec<_>, String>>()
+            })
+            .map_err(PyValueError::new_err)?;
+        rows_output(py, rows, imgs.single)
+    }
+
+    /// The `k` most probable grid cells of `level` that are more than `min_separation_deg`
+    /// apart (greedy non-maximum suppression, as `hyperpose predict`'s top modes): for each
+    /// image a dict with `rotations` `[k, 3, 3]`, `log_density` `[k]`, `probability` `[k]`
+    /// (the cell's mass) and `index` `[k]` (grid indices). One dict for one image, a list for a
+    /// batch.
+    #[pyo3(signature = (images, k = 5, level = 4, min_separation_deg = 30.0, bbox = None))]
+    fn modes<'py>(
+        &self,
+        py: Python<'py>,
+        images: &Bound<'py, PyAny>,
+        k: usize,
+        level: u32,
+        min_separation_deg: f64,
+        bbox: Option<&Bound<'py, PyAny>>,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        if !(min_separation_deg.is_finite() && min_separation_deg >= 0.0) {
+            return Err(PyValueError::new_err(format!(
+                "min_separation_deg must be a non-negative angle, got {min_separation_deg}"
+            )));
+        }
+        let grid = cached_grid(level)?;
+        let imgs = self::images(images)?;
+        let b = boxes(bbox, &imgs)?;
+        let crops = self.prepared(&imgs, &b);
+        let rows = self.grid_densities(py, &crops, grid, &imgs.names)?;
+        let found = py
+            .detach(|| {
+                rows.into_iter()
+                    .map(|row| {
+                        let d = GridDensity::from_logits(row).map_err(|e| e.to_string())?;
+                        top_modes(grid, &d, k, min_separation_deg.to_radians(), f64::INFINITY)
+                            .map_err(|e| e.to_string())
+                    })
+                    .collect::<Result<Vec<_>, String>>()
+            })
+            .map_err(PyValueError::new_err)?;
+        let dicts = found
+            .into_iter()
+            .map(|modes| {
+                let d = PyDict::new(py);
+                let n = modes.len();
+                let rot: Vec<f64> = modes.iter().flat_map(|m| so3_grid::to_row_major(&m.rotation)).collect();
+                d.set_item("rotations", float_output(py, rot, &with_tail(&[n], &[3, 3]), Dtype::F64)?)?;
+                d.set_item(
+                    "log_density",
+                    float_output(py, modes.iter().map(|m| m.log_density).collect(), &[n], Dtype::F64)?,
+                )?;
+                d.set_item(
+                    "probability",
+                    float_output(py, modes.iter().map(|m| m.probability).collect(), &[n], Dtype::F64)?,
+                )?;
+                let idx: Vec<i64> = modes.iter().map(|m| m.index as i64).collect();
+                d.set_item("index", crate::arrays::index_output(py, idx, &[n])?)?;
+                Ok(d.into_any())
+            })
+            .collect::<PyResult<Vec<_>>>()?;
+        if imgs.single {
+            Ok(dicts.into_iter().next().expect("one image"))
+        } else {
+            Ok(PyList::new(py, dicts)?.into_any())
+        }
+    }
+
+    fn __repr__(&self) -> String {
+        format!(
+            "hyperpose.Model({:?}, device={:?}, image_size={})",
+            self.run_dir.display().to_string(),
+            self.device,
+            self.predictor.image_size()
+        )
+    }
+}
+
+/// Adds the class to `m`.
+pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
+    m.add_class::<Model>()
+}
