@@ -1,7 +1,9 @@
 //! `hyperpose bench`: timings of a training step and of a grid density, as one JSON line;
 //! `bench quality` runs the SYMSOL-lite benchmark ([`crate::quality`]).
 
-use hyperpose_model::bench::{density, median, parity, train_step_kernels, train_step_profile, TrainStepBench};
+use hyperpose_model::bench::{
+    density, median, parity, predictor_density, train_step_kernels, train_step_profile, TrainStepBench,
+};
 use hyperpose_model::{BackboneKind, HeadConfig, Kernels};
 
 /// Time a training step or a grid density; prints `{"median_s": …, …}`.
@@ -60,6 +62,11 @@ pub enum What {
         /// Device: cpu or cuda.
         #[arg(long, default_value = "cpu")]
         device: String,
+        /// Time a trained run instead of the default model, through the library's inference
+        /// entry point (`Predictor`: preprocessing, features, the grid, normalisation), as
+        /// the Python package's `Model.predict` runs it.
+        #[arg(long)]
+        checkpoint: Option<std::path::PathBuf>,
     },
     /// One training step and one grid density on two devices (or layer implementations) from
     /// the same weights, batch and queries: the loss, every gradient and the log density
@@ -190,10 +197,15 @@ pub fn run(args: Args) -> anyhow::Result<()> {
                 serde_json::json!({"bench": "train-step", "backbone": format!("{backbone:?}").to_lowercase(), "backbone_width": backbone_width, "size": size, "batch": batch, "queries": queries, "head": head, "kernels": kernels, "profile": profile}),
             )
         }
-        What::Density { level, runs, device } => {
+        What::Density { level, runs, device, checkpoint } => {
             let dev = hyperpose_model::train::device_for(&device)?;
-            let t = density(level, runs, &dev)?;
-            (t, serde_json::json!({"bench": "density", "level": level}))
+            match checkpoint {
+                None => (density(level, runs, &dev)?, serde_json::json!({"bench": "density", "level": level})),
+                Some(run) => (
+                    predictor_density(&run, level, runs, &dev)?,
+                    serde_json::json!({"bench": "density", "level": level, "checkpoint": run.display().to_string()}),
+                ),
+            }
         }
     };
     let mut out = extra;

@@ -189,6 +189,28 @@ pub fn density(level: u32, runs: usize, device: &Device) -> Result<Vec<f64>> {
     Ok(times)
 }
 
+/// Seconds per call of [`crate::predict::Predictor::log_density`] for the run in `run_dir` on
+/// one random image of the run's size, preprocessing included, the grid built once (as the
+/// Python package caches it): the Rust side of the binding's overhead.
+pub fn predictor_density(run_dir: &std::path::Path, level: u32, runs: usize, device: &Device) -> Result<Vec<f64>> {
+    use rand::{Rng, SeedableRng};
+    let grid = HopfGrid::new(level).map_err(|e| ModelError::Invalid(e.to_string()))?;
+    let predictor = crate::predict::Predictor::load(run_dir, device)?;
+    let side = predictor.image_size() as u32;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0);
+    let image = image::RgbImage::from_fn(side, side, |_, _| image::Rgb([rng.random(), rng.random(), rng.random()]));
+    let mut times = Vec::with_capacity(runs);
+    for _ in 0..runs.max(1) + 1 {
+        let s = Instant::now();
+        let crop = predictor.preprocess(&image, None);
+        std::hint::black_box(predictor.log_density(&crop, &grid)?);
+        times.push(s.elapsed().as_secs_f64());
+    }
+    // The first call warms the allocator and the kernels' buffers, as Python's first call does.
+    times.remove(0);
+    Ok(times)
+}
+
 /// Seconds of the parts of [`density`] (grid rotations, embedding alone, embedding + MLP) on
 /// the CPU, to see where the time goes.
 pub fn density_parts(level: u32) -> Result<[f64; 4]> {

@@ -169,7 +169,7 @@ pub fn train_within(
         if let (Some(r), Some(_), Some(cap)) = (rate, budget_seconds, replan_cap) {
             let fit = (done + (left.max(0.0) / r).floor() as u64).min(cap);
             if fit > done && (fit as f64 - end as f64).abs() > 0.02 * end as f64 {
-                trainer.set_iterations(fit)?;
+                trainer.replan_iterations(fit)?;
                 if opts.progress {
                     eprintln!("[budget] {r:.3} s/step measured: schedule re-planned from {end} to {fit} iterations");
                 }

@@ -127,6 +127,12 @@ pub struct TrainConfig {
     /// Linear warm-up iterations before cosine decay (shortened for short runs, see
     /// [`TrainConfig::effective_warmup`]).
     pub warmup: u64,
+    /// Where a re-planned schedule picks up, `(step, progress)`: from `step` on the cosine
+    /// continues from `progress` (0 to 1) to the end of the run, so that changing the run's
+    /// length mid-run ([`TrainConfig::replanned`], the budget planner) keeps the learning rate
+    /// continuous. Absent in a run that was never re-planned.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub schedule_from: Option<(u64, f64)>,
     /// Square image size in pixels.
     pub image_size: usize,
     /// Queries per image (the last one is the ground truth).
@@ -326,6 +332,7 @@ impl Default for TrainConfig {
             batch_size: 16,
             lr: 1e-4,
             warmup: 1000,
+            schedule_from: None,
             image_size: 64,
             queries: 4096,
             query_mode: QueryMode::Random,
@@ -402,6 +409,14 @@ impl TrainConfig {
         }
         if self.queries < 2 {
             return bad(format!("queries must be at least 2, got {}", self.queries));
+        }
+        if let Some((step, progress)) = self.schedule_from {
+            if !(0.0..=1.0).contains(&progress) || step > self.iterations {
+                return bad(format!(
+                    "schedule_from = [{step}, {progress}]: the progress must be 0 to 1 and the step at most iterations ({})",
+                    self.iterations
+                ));
+            }
         }
         if let Some(m) = self.loss_queries {
             if self.query_mode == QueryMode::Grid {
@@ -518,18 +533,72 @@ impl TrainConfig {
     /// Learning rate of iteration `step` (0-based): linear warm-up, then cosine decay to 0.
     pub fn lr_at(&self, step: u64) -> f64 {
         let w = self.effective_warmup();
-        if step < w {
+        let anchored = self.schedule_from.is_some_and(|(s, _)| step >= s);
+        if step < w && !anchored {
             return self.lr * (step + 1) as f64 / w as f64;
         }
+        self.lr * 0.5 * (1.0 + (std::f64::consts::PI * self.cosine_progress(step)).cos())
+    }
+
+    /// How far iteration `step` is through the cosine decay, 0 to 1.
+    fn cosine_progress(&self, step: u64) -> f64 {
+        if let Some((s, p)) = self.schedule_from.filter(|&(s, _)| step >= s) {
+            let span = self.iterations.saturating_sub(s).max(1) as f64;
+            return (p + (1.0 - p) * ((step - s) as f64 / span)).min(1.0);
+        }
+        let w = self.effective_warmup();
         let span = (self.iterations - w).max(1) as f64;
-        let t = ((step - w) as f64 / span).min(1.0);
-        self.lr * 0.5 * (1.0 + (std::f64::consts::PI * t).cos())
+        (step.saturating_sub(w) as f64 / span).min(1.0)
+    }
+
+    /// This configuration with the run's length changed to `iterations` at iteration `step`,
+    /// the learning rate continuous: the warm-up keeps its length, and from `step` on the
+    /// cosine continues from where it was to the new end (instead of jumping to where the new
+    /// length would have put it). Between the warm-up and `step` the returned schedule is the
+    /// new length's; those iterations are done when a run re-plans.
+    pub fn replanned(&self, step: u64, iterations: u64) -> TrainConfig {
+        let w = self.effective_warmup();
+        let mut next = TrainConfig { iterations, warmup: w, ..self.clone() };
+        next.schedule_from = (step >= w).then(|| (step, self.cosine_progress(step)));
+        next
     }
 }
 
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_replanned_schedule_keeps_the_learning_rate_continuous() {
+        let cfg = TrainConfig { iterations: 4000, warmup: 100, lr: 1e-3, ..TrainConfig::default() };
+        for (at, new_len) in [(600, 3000), (600, 6000), (2500, 2600), (3999, 8000)] {
+            let re = cfg.replanned(at, new_len);
+            // Continuous at the re-plan: one step's change, as in the old schedule.
+            let jump = (re.lr_at(at) - cfg.lr_at(at)).abs();
+            let step = (cfg.lr_at(at) - cfg.lr_at(at + 1)).abs().max(re.lr_at(at) - re.lr_at(at + 1)).abs();
+            assert!(jump <= 1e-15, "re-plan at {at} to {new_len}: lr {} then {}", cfg.lr_at(at), re.lr_at(at));
+            assert!(step < 1e-5);
+            // Still decays monotonically to zero at the new end.
+            assert!((at..new_len).step_by(97).all(|k| re.lr_at(k + 1) <= re.lr_at(k) + 1e-18));
+            assert!(re.lr_at(new_len - 1) < 1e-3 * 1e-3 + re.lr * 1e-5, "{}", re.lr_at(new_len - 1));
+            assert!(re.lr_at(new_len) == 0.0);
+            // A second re-plan composes.
+            let again = re.replanned(at + 100, new_len + 500);
+            assert!((again.lr_at(at + 100) - re.lr_at(at + 100)).abs() <= 1e-15);
+        }
+        // The warm-up keeps its length, and the re-planned schedule survives the config file.
+        let re = cfg.replanned(600, 3000);
+        assert_eq!(re.effective_warmup(), cfg.effective_warmup());
+        assert_eq!(
+            (0..100).map(|k| re.lr_at(k)).collect::<Vec<_>>(),
+            (0..100).map(|k| cfg.lr_at(k)).collect::<Vec<_>>()
+        );
+        let back: TrainConfig = toml::from_str(&toml::to_string(&re).unwrap()).unwrap();
+        assert_eq!(back.lr_at(1234), re.lr_at(1234));
+        // The old behaviour, for the record: setting the length jumps by a large fraction.
+        let naive = TrainConfig { iterations: 3000, ..cfg.clone() };
+        assert!((naive.lr_at(600) - cfg.lr_at(600)).abs() > 1e-5);
+    }
 
     #[test]
     fn schedule_warms_up_then_decays() {

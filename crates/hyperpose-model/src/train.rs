@@ -349,6 +349,15 @@ impl Trainer {
         Ok(())
     }
 
+    /// Changes the run's length to `iterations` from the current step with the learning rate
+    /// continuous ([`TrainConfig::replanned`]): how the budget planner re-plans mid-run.
+    pub fn replan_iterations(&mut self, iterations: u64) -> Result<()> {
+        let cfg = self.cfg.replanned(self.step, iterations);
+        cfg.validate(Path::new("--iterations"))?;
+        self.cfg = cfg;
+        Ok(())
+    }
+
     /// The configuration.
     pub fn config(&self) -> &TrainConfig {
         &self.cfg

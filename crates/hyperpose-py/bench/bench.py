@@ -9,7 +9,8 @@ Measures, each as the median of --runs:
 - hyperpose.nearest for 10^6 rotations at level 5 against IPDF's nearest-grid-point rule in
   NumPy (argmax of |q·q_grid| over the whole grid), timed on 200 rotations and scaled up;
 - Model.predict of one 64×64 image at level 5 (default model) against `hyperpose bench density
-  --level 5` on the same machine, which times the grid MLP and its logsumexp alone.
+  --level 5 --checkpoint RUN`, the same work through the Rust library (the binding's overhead),
+  and against plain `hyperpose bench density --level 5` (the grid MLP and its logsumexp alone).
 Build the package in release first (`pip install ./crates/hyperpose-py`).
 """
 
@@ -85,12 +86,18 @@ def main():
         image = np.random.default_rng(0).integers(0, 256, size=(64, 64, 3), dtype=np.uint8)
         model.predict(image, level=5)
         result["density_level5_python_s"] = median_time(lambda: model.predict(image, level=5), args.runs)
-        out = subprocess.run(
-            [args.hyperpose, "bench", "density", "--level", "5", "--runs", str(args.runs)],
-            check=True, capture_output=True, text=True,
-        ).stdout
-        result["density_level5_hyperpose_bench_s"] = json.loads(out.strip().splitlines()[-1])["median_s"]
-    result["density_binding_overhead"] = result["density_level5_python_s"] / result["density_level5_hyperpose_bench_s"] - 1
+        def bench(*extra):
+            out = subprocess.run(
+                [args.hyperpose, "bench", "density", "--level", "5", "--runs", str(args.runs), *extra],
+                check=True, capture_output=True, text=True,
+            ).stdout
+            return json.loads(out.strip().splitlines()[-1])["median_s"]
+
+        # The same run and the same work in Rust (Predictor: preprocessing, features, grid,
+        # normalisation), and the grid part alone on the default model.
+        result["density_level5_rust_predictor_s"] = bench("--checkpoint", str(d / "run"))
+        result["density_level5_hyperpose_bench_grid_only_s"] = bench()
+    result["density_binding_overhead"] = result["density_level5_python_s"] / result["density_level5_rust_predictor_s"] - 1
     text = json.dumps(result, indent=2)
     print(text)
     if args.out:

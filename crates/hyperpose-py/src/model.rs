@@ -164,10 +164,12 @@ impl Model {
     }
 }
 
-fn rows_output<'py>(py: Python<'py>, rows: Vec<Vec<f32>>, single: bool) -> PyResult<Bound<'py, PyAny>> {
+fn rows_output<'py>(py: Python<'py>, mut rows: Vec<Vec<f32>>, single: bool) -> PyResult<Bound<'py, PyAny>> {
     let (b, n) = (rows.len(), rows.first().map_or(0, Vec::len));
     let shape = if single { vec![n] } else { vec![b, n] };
-    f32_output(py, rows.into_iter().flatten().collect(), &shape)
+    // One row is handed over as it is; a batch is joined once.
+    let values = if b == 1 { rows.pop().unwrap_or_default() } else { rows.concat() };
+    f32_output(py, values, &shape)
 }
 
 #[pymethods]
