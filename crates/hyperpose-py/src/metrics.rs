@@ -136,6 +136,17 @@ fn per_image_output<'py>(py: Python<'py>, values: Vec<f64>, single: bool) -> PyR
     }
 }
 
+/// One per-image metric of every image ([`per_image`], [`per_image_output`]).
+fn per_image_column<'py>(
+    py: Python<'py>,
+    log_density: &Bound<'py, PyAny>,
+    annotations: &Bound<'py, PyAny>,
+    metric: fn(&ImageMetrics) -> f64,
+) -> PyResult<Bound<'py, PyAny>> {
+    let (m, single) = per_image(py, log_density, annotations)?;
+    per_image_output(py, m.iter().map(metric).collect(), single)
+}
+
 /// The log likelihood of the annotations under each density, read at each annotation's
 /// nearest grid point (IPDF's reading) and averaged over the annotation set; the density's
 /// volume is π² (a uniform density has log likelihood −ln π² ≈ −2.29).
@@ -149,8 +160,7 @@ fn log_likelihood<'py>(
     log_density: &Bound<'py, PyAny>,
     annotations: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let (m, single) = per_image(py, log_density, annotations)?;
-    per_image_output(py, m.iter().map(|m| m.log_likelihood).collect(), single)
+    per_image_column(py, log_density, annotations, |m| m.log_likelihood)
 }
 
 /// The spread in degrees: the expected distance of a rotation drawn from the density to the
@@ -161,8 +171,7 @@ fn spread_deg<'py>(
     log_density: &Bound<'py, PyAny>,
     annotations: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let (m, single) = per_image(py, log_density, annotations)?;
-    per_image_output(py, m.iter().map(|m| m.spread_deg).collect(), single)
+    per_image_column(py, log_density, annotations, |m| m.spread_deg)
 }
 
 /// The error in degrees of each density's single estimate (the grid argmax) against the
@@ -173,8 +182,7 @@ fn errors_deg<'py>(
     log_density: &Bound<'py, PyAny>,
     annotations: &Bound<'py, PyAny>,
 ) -> PyResult<Bound<'py, PyAny>> {
-    let (m, single) = per_image(py, log_density, annotations)?;
-    per_image_output(py, m.iter().map(|m| m.error_deg).collect(), single)
+    per_image_column(py, log_density, annotations, |m| m.error_deg)
 }
 
 /// The fraction of images whose estimate (the grid argmax) is within `deg` degrees of an
