@@ -984,10 +984,11 @@ pub fn run_benchmark(p: &QualityConfig) -> Result<QualityOutcome> {
 
 /// `hyperpose bench quality`: the flags into a [`QualityConfig`], [`run_benchmark`], a summary.
 pub fn run(args: Args) -> Result<()> {
-    let o = run_benchmark(&QualityConfig::from_args(&args)?)?;
+    let cfg = QualityConfig::from_args(&args)?;
+    let o = run_benchmark(&cfg)?;
     let (doc, json_path, md_path) = (&o.doc, &o.json, &o.markdown);
     println!("bench quality finished in {:.1} min: {} and {}", o.minutes, json_path.display(), md_path.display());
-    for head in doc_heads(doc) {
+    for head in cfg.heads.iter().map(|h| h.name()) {
         let sec = &doc[head];
         println!(
             "  {:5}  avg LL {:.2}, spread {:.1}°, {} steps at {:.3} s/step{}",
@@ -1000,11 +1001,6 @@ pub fn run(args: Args) -> Result<()> {
         );
     }
     Ok(())
-}
-
-/// The head sections of a benchmark document, in the order they were run.
-fn doc_heads(doc: &Value) -> impl Iterator<Item = &str> {
-    ["hyper", "ipdf"].into_iter().filter(|h| doc.get(*h).is_some())
 }
 
 #[cfg(test)]

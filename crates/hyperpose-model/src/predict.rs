@@ -32,6 +32,7 @@
 //! ```
 
 use std::path::Path;
+use std::sync::{Arc, Mutex};
 
 use candle_core::{Device, Tensor};
 use hyperpose_data::objects::fit_image;
@@ -58,10 +59,16 @@ pub fn image_features(model: &Model, image: &image::RgbImage, size: usize) -> Re
 /// ln π², the log volume of SO(3).
 const LN_PI2: f64 = 2.0 * 1.144_729_885_849_400_2;
 
+/// A grid level and its rotations as float32 rows.
+type GridRows = (u32, Arc<Vec<[f32; 9]>>);
+
 /// A trained model with the configuration it was trained with.
 pub struct Predictor {
     model: Model,
     config: TrainConfig,
+    /// The float32 rotations of the last grid scored (85 MB at level 5), kept for the next
+    /// image instead of being rebuilt per call.
+    grid_rows: Mutex<Option<GridRows>>,
 }
 
 impl Predictor {
@@ -83,12 +90,12 @@ impl Predictor {
             }
         }
         let (model, config) = Model::load_on(run_dir, device)?;
-        Ok(Predictor { model, config })
+        Ok(Predictor::new(model, config))
     }
 
     /// A predictor over a model already in memory.
     pub fn new(model: Model, config: TrainConfig) -> Predictor {
-        Predictor { model, config }
+        Predictor { model, config, grid_rows: Mutex::new(None) }
     }
 
     /// The model.
@@ -152,11 +159,24 @@ impl Predictor {
         Ok(at.into_iter().map(|v| (f64::from(v) + shift) as f32).collect())
     }
 
+    /// `grid`'s rotations as float32 rows, built once per grid level.
+    fn grid_rows(&self, grid: &HopfGrid) -> Arc<Vec<[f32; 9]>> {
+        let mut slot = self.grid_rows.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
+        match &*slot {
+            Some((level, rows)) if *level == grid.level() => Arc::clone(rows),
+            _ => {
+                let rows = Arc::new(grid.rotations_row_major_f32());
+                *slot = Some((grid.level(), Arc::clone(&rows)));
+                rows
+            }
+        }
+    }
+
     /// The prepared image, its logits on `grid` and the shift `ln N − ln π² − logsumexp` that
     /// turns a logit into a log density.
     fn on_grid(&self, image: &image::RgbImage, grid: &HopfGrid) -> Result<(PreparedImage, Vec<f32>, f64)> {
         let prepared = self.prepare(image)?;
-        let l = self.model.prepared_logits_on_grid(&prepared, grid, &grid.rotations_row_major_f32())?;
+        let l = self.model.prepared_logits_on_grid(&prepared, grid, &self.grid_rows(grid))?;
         let shift = (l.len() as f64).ln() - LN_PI2 - crate::density::logsumexp(&l);
         Ok((prepared, l, shift))
     }

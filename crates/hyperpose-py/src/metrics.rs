@@ -30,7 +30,7 @@ fn densities(log_density: &Bound<'_, PyAny>) -> PyResult<Densities> {
             )))
         }
     };
-    let level = (0..=so3_grid::MAX_LEVEL).find(|&l| HopfGrid::size_of_level(l) == n).ok_or_else(|| {
+    let level = HopfGrid::level_of_size(n).ok_or_else(|| {
         PyValueError::new_err(format!(
             "log_density: {n} values per image is not the size of a grid level (72·8^level: 72, 576, 4608, …)"
         ))

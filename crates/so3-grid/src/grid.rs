@@ -75,6 +75,12 @@ impl HopfGrid {
         HopfGrid::new(HopfGrid::level_for_size(size)?)
     }
 
+    /// The level whose grid has exactly `size` rotations, if any (where
+    /// [`HopfGrid::level_for_size`] rounds to the nearest level).
+    pub fn level_of_size(size: usize) -> Option<u32> {
+        (0..=MAX_LEVEL).find(|&l| HopfGrid::size_of_level(l) == size)
+    }
+
     /// The level [`HopfGrid::from_size`] picks for `size`.
     pub fn level_for_size(size: usize) -> Result<u32, GridError> {
         if size == 0 {

@@ -69,6 +69,8 @@ fn sizes_and_from_size() {
     assert_eq!(HopfGrid::level_for_size(4096).unwrap(), 2);
     assert_eq!(HopfGrid::level_for_size(2_000_000).unwrap(), 5);
     assert_eq!(HopfGrid::level_for_size(1).unwrap(), 0);
+    assert_eq!(HopfGrid::level_of_size(36864), Some(3));
+    assert_eq!(HopfGrid::level_of_size(4096), None);
     assert_eq!(HopfGrid::from_size(36864).unwrap().len(), 36864);
     assert!(HopfGrid::new(7).is_err());
     assert!(HopfGrid::from_size(0).is_err());
