@@ -137,34 +137,10 @@ impl GridEvaluator {
         density: &GridDensity,
     ) -> Result<Rotation3<f64>, EvalError<M::Error>> {
         let start = self.grid.rotation(density.argmax());
-        let Some(opts) = self.options.refine else {
-            return Ok(start);
-        };
-        // The closure cannot return errors: remember the first and stop the ascent with NaN.
-        let failure = std::cell::RefCell::new(None);
-        let f = |rs: &[Rotation3<f64>]| -> Vec<f64> {
-            let rows: Vec<[f32; 9]> = rs.iter().map(to_row_major_f32).collect();
-            match model.logits(input, &rows) {
-                Ok(v) if v.len() == rows.len() => v.into_iter().map(f64::from).collect(),
-                Ok(v) => {
-                    failure.borrow_mut().get_or_insert(EvalError::Metrics(MetricsError::LengthMismatch {
-                        what: "model logits for the refinement rotations",
-                        expected: rows.len(),
-                        got: v.len(),
-                    }));
-                    Vec::new()
-                }
-                Err(e) => {
-                    failure.borrow_mut().get_or_insert(EvalError::Model(e));
-                    Vec::new()
-                }
-            }
-        };
-        let refined = refine_batched(&start, f, &opts);
-        if let Some(e) = failure.into_inner() {
-            return Err(e);
+        match self.options.refine {
+            None => Ok(start),
+            Some(opts) => refine_estimate(model, input, &start, &opts),
         }
-        Ok(refined?.rotation)
     }
 
     /// All metrics of one image with annotated equivalent rotations `annotations`.
@@ -200,4 +176,40 @@ impl GridEvaluator {
         };
         Ok((metrics, density))
     }
+}
+
+/// `start` (a grid argmax) refined by gradient ascent on `model`'s logit of `input`
+/// ([`refine_batched`]): the single estimate of [`GridEvaluator::estimate`], for callers that
+/// keep the grid's rotations themselves.
+pub fn refine_estimate<M: DensityModel>(
+    model: &M,
+    input: &M::Input,
+    start: &Rotation3<f64>,
+    opts: &RefineOptions,
+) -> Result<Rotation3<f64>, EvalError<M::Error>> {
+    // The closure cannot return errors: remember the first and stop the ascent with NaN.
+    let failure = std::cell::RefCell::new(None);
+    let f = |rs: &[Rotation3<f64>]| -> Vec<f64> {
+        let rows: Vec<[f32; 9]> = rs.iter().map(to_row_major_f32).collect();
+        match model.logits(input, &rows) {
+            Ok(v) if v.len() == rows.len() => v.into_iter().map(f64::from).collect(),
+            Ok(v) => {
+                failure.borrow_mut().get_or_insert(EvalError::Metrics(MetricsError::LengthMismatch {
+                    what: "model logits for the refinement rotations",
+                    expected: rows.len(),
+                    got: v.len(),
+                }));
+                Vec::new()
+            }
+            Err(e) => {
+                failure.borrow_mut().get_or_insert(EvalError::Model(e));
+                Vec::new()
+            }
+        }
+    };
+    let refined = refine_batched(start, f, opts);
+    if let Some(e) = failure.into_inner() {
+        return Err(e);
+    }
+    Ok(refined?.rotation)
 }

@@ -59,7 +59,7 @@ pub mod spread;
 
 pub use annotations::{error_deg, rotations_from_row_major, AnnotationSet, IndexKind};
 pub use density::GridDensity;
-pub use driver::{DensityModel, EvalError, EvalOptions, GridEvaluator};
+pub use driver::{refine_estimate, DensityModel, EvalError, EvalOptions, GridEvaluator};
 pub use error::MetricsError;
 pub use estimate::{
     median, refine, refine_batched, refine_with_gradient, summarize_errors, ErrorSummary, RefineOptions, Refined,

@@ -73,6 +73,14 @@ pub enum ModelError {
     /// A value given to the model is out of range (wrong image size, empty batch, …).
     #[error("invalid input: {0}")]
     Invalid(String),
+    /// A run folder, or a file a run folder must hold, does not exist.
+    #[error("{path}: {message}")]
+    NotFound {
+        /// The missing folder or file.
+        path: PathBuf,
+        /// What was expected there.
+        message: String,
+    },
     /// The data pipeline failed.
     #[error("data: {0}")]
     Data(String),

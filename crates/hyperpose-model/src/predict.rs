@@ -1,9 +1,11 @@
 //! Inference from a trained run, as a library: [`Predictor`] loads a run folder and turns
-//! images into log densities over SO(3), preprocessing each image exactly as training did.
-//! `hyperpose eval`, `predict`, `plot` and `demo` all go through it, and so can your code.
+//! images into log densities over SO(3), preprocessing each image exactly as training did,
+//! and into what `hyperpose predict` reports of them ([`Predictor::predict`]: the refined
+//! mode, separated modes, entropy, a mode count). `hyperpose eval`, `predict`, `plot`,
+//! `demo` and `bench quality` all go through it, and so can your code.
 //!
 //! ```
-//! use hyperpose_model::predict::Predictor;
+//! use hyperpose_model::predict::{PredictOptions, Predictor};
 //! use hyperpose_model::train::Trainer;
 //! use hyperpose_model::{HeadConfig, ModelConfig, TrainConfig};
 //! use so3_grid::HopfGrid;
@@ -28,6 +30,10 @@
 //! // The same density at chosen rotations: the grid's own points give the grid's values.
 //! let at = predictor.log_density_at(&crop, &[grid.rotation(7)], &grid)?;
 //! assert!((at[0] - log_p[7]).abs() < 1e-4);
+//! // What `hyperpose predict` prints: the mode, the top separated modes, the entropy.
+//! let p = predictor.predict(&crop, &grid, &PredictOptions { top_k: 3, ..PredictOptions::default() })?;
+//! assert_eq!(p.top_modes.len(), 3);
+//! assert!(p.entropy <= 2.2895); // at most the uniform density's ln π²
 //! # Ok::<(), Box<dyn std::error::Error>>(())
 //! ```
 
@@ -36,6 +42,10 @@ use std::sync::{Arc, Mutex};
 
 use candle_core::{Device, Tensor};
 use hyperpose_data::objects::fit_image;
+use hyperpose_metrics::{
+    estimate_mode_count, refine_estimate, top_modes, DensityModel, EvalError, GridDensity, Mode, ModeCountOptions,
+    RefineOptions,
+};
 use nalgebra::Rotation3;
 use so3_grid::HopfGrid;
 
@@ -62,6 +72,68 @@ const LN_PI2: f64 = 2.0 * 1.144_729_885_849_400_2;
 /// A grid level and its rotations as float32 rows.
 type GridRows = (u32, Arc<Vec<[f32; 9]>>);
 
+/// The candle model as a [`DensityModel`] of the metrics crate, whose input is one prepared
+/// image (its features and generated MLP, [`Predictor::prepare`]): what evaluation scores.
+pub struct ModelDensity<'a>(pub &'a Model);
+
+impl DensityModel for ModelDensity<'_> {
+    type Input = PreparedImage;
+    type Error = ModelError;
+
+    fn logits(&self, image: &PreparedImage, rotations: &[[f32; 9]]) -> Result<Vec<f32>> {
+        self.0.prepared_logits_at(image, rotations)
+    }
+
+    fn grid_logits(&self, image: &PreparedImage, grid: &HopfGrid, rotations: &[[f32; 9]]) -> Result<Vec<f32>> {
+        self.0.prepared_logits_on_grid(image, grid, rotations)
+    }
+}
+
+/// A metrics error as the model crate's.
+fn eval_error(e: EvalError<ModelError>) -> ModelError {
+    match e {
+        EvalError::Model(e) => e,
+        EvalError::Metrics(e) => ModelError::Invalid(e.to_string()),
+    }
+}
+
+/// What [`Predictor::predict`] reports of one image beyond its density.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct PredictOptions {
+    /// Separated modes to list.
+    pub top_k: usize,
+    /// Modes closer than this many degrees are one mode (listing and counting).
+    pub min_separation_deg: f64,
+    /// Refine the grid argmax by gradient ascent on the logit (IPDF: 100 steps of 1e-4).
+    pub refine: Option<RefineOptions>,
+}
+
+impl Default for PredictOptions {
+    /// `hyperpose predict`'s defaults: 5 modes 30° apart, no refinement.
+    fn default() -> Self {
+        PredictOptions { top_k: 5, min_separation_deg: 30.0, refine: None }
+    }
+}
+
+/// The distribution of one image and what it says ([`Predictor::predict`]).
+#[derive(Debug, Clone)]
+pub struct Prediction {
+    /// The logits over the grid, in grid index order (log densities up to a constant).
+    pub density: GridDensity,
+    /// The single estimate: the grid argmax, refined when asked.
+    pub mode: Rotation3<f64>,
+    /// Log density (volume π²) at [`Prediction::mode`].
+    pub mode_log_density: f64,
+    /// The most probable grid cells, pairwise more than the separation apart.
+    pub top_modes: Vec<Mode>,
+    /// Differential entropy in nats (uniform: ln π² ≈ 2.29).
+    pub entropy: f64,
+    /// Separated modes within 10 % of the highest density ([`estimate_mode_count`]).
+    pub num_modes: usize,
+    /// The count hit its cap: a continuous symmetry or a flat density.
+    pub num_modes_capped: bool,
+}
+
 /// A trained model with the configuration it was trained with.
 pub struct Predictor {
     model: Model,
@@ -76,17 +148,20 @@ impl Predictor {
     /// train` writes them) onto `device`, with messages that say what is missing.
     pub fn load(run_dir: &Path, device: &Device) -> Result<Predictor> {
         if !run_dir.is_dir() {
-            return Err(ModelError::Invalid(format!(
-                "checkpoint {} is not a folder (pass the run folder of `hyperpose train`)",
-                run_dir.display()
-            )));
+            return Err(ModelError::NotFound {
+                path: run_dir.to_path_buf(),
+                message: format!(
+                    "{} (pass the --out folder of `hyperpose train`)",
+                    if run_dir.exists() { "is not a folder" } else { "does not exist" }
+                ),
+            });
         }
         for file in [crate::checkpoint::STATE_FILE, crate::checkpoint::WEIGHTS_FILE] {
             if !run_dir.join(file).is_file() {
-                return Err(ModelError::Invalid(format!(
-                    "checkpoint folder {} has no {file}: is it a finished `hyperpose train` run?",
-                    run_dir.display()
-                )));
+                return Err(ModelError::NotFound {
+                    path: run_dir.to_path_buf(),
+                    message: format!("the run folder has no {file}: is it a finished `hyperpose train` run?"),
+                });
             }
         }
         let (model, config) = Model::load_on(run_dir, device)?;
@@ -157,6 +232,61 @@ impl Predictor {
         let queries: Vec<[f32; 9]> = rotations.iter().map(so3_grid::to_row_major_f32).collect();
         let at = self.model.prepared_logits_at(&prepared, &queries)?;
         Ok(at.into_iter().map(|v| (f64::from(v) + shift) as f32).collect())
+    }
+
+    /// The density of one image over `grid` (its logits, with the normaliser and entropy of
+    /// the metrics crate).
+    pub fn density(&self, image: &image::RgbImage, grid: &HopfGrid) -> Result<GridDensity> {
+        let (_, logits, _) = self.on_grid(image, grid)?;
+        GridDensity::from_logits(logits).map_err(|e| ModelError::Invalid(e.to_string()))
+    }
+
+    /// The `k` most probable cells of `grid` pairwise more than `min_separation_deg` apart
+    /// (greedy non-maximum suppression, [`top_modes`]).
+    pub fn modes(
+        &self,
+        image: &image::RgbImage,
+        grid: &HopfGrid,
+        k: usize,
+        min_separation_deg: f64,
+    ) -> Result<Vec<Mode>> {
+        let density = self.density(image, grid)?;
+        top_modes(grid, &density, k, min_separation_deg.to_radians(), f64::INFINITY)
+            .map_err(|e| ModelError::Invalid(e.to_string()))
+    }
+
+    /// Everything `hyperpose predict` says of one image on `grid`: the density, the refined
+    /// mode and its log density, the top separated modes, the entropy and a mode count.
+    pub fn predict(&self, image: &image::RgbImage, grid: &HopfGrid, opts: &PredictOptions) -> Result<Prediction> {
+        if !(opts.min_separation_deg.is_finite() && opts.min_separation_deg >= 0.0) {
+            return Err(ModelError::Invalid(format!(
+                "the separation of modes must be a non-negative number of degrees, got {}",
+                opts.min_separation_deg
+            )));
+        }
+        let (prepared, logits, _) = self.on_grid(image, grid)?;
+        let density = GridDensity::from_logits(logits).map_err(|e| ModelError::Invalid(e.to_string()))?;
+        let model = ModelDensity(&self.model);
+        let start = grid.rotation(density.argmax());
+        let mode = match &opts.refine {
+            None => start,
+            Some(r) => refine_estimate(&model, &prepared, &start, r).map_err(eval_error)?,
+        };
+        let mode_logit = model.logits(&prepared, &[so3_grid::to_row_major_f32(&mode)])?[0];
+        let separation = opts.min_separation_deg.to_radians();
+        let invalid = |e: hyperpose_metrics::MetricsError| ModelError::Invalid(e.to_string());
+        let top = top_modes(grid, &density, opts.top_k, separation, f64::INFINITY).map_err(invalid)?;
+        let count = ModeCountOptions { min_separation: separation, ..ModeCountOptions::default() };
+        let num_modes = estimate_mode_count(grid, &density, &count).map_err(invalid)?;
+        Ok(Prediction {
+            mode,
+            mode_log_density: density.log_density_of_logit(f64::from(mode_logit)),
+            top_modes: top,
+            entropy: density.entropy(),
+            num_modes,
+            num_modes_capped: num_modes >= count.max_modes,
+            density,
+        })
     }
 
     /// `grid`'s rotations as float32 rows, built once per grid level.

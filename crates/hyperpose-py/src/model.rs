@@ -2,8 +2,8 @@
 
 use std::path::{Path, PathBuf};
 
-use hyperpose_metrics::{top_modes, GridDensity};
 use hyperpose_model::predict::Predictor;
+use hyperpose_model::ModelError;
 use numpy::{PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyFileNotFoundError, PyValueError};
 use pyo3::prelude::*;
@@ -180,24 +180,11 @@ impl Model {
     #[staticmethod]
     #[pyo3(signature = (run_dir, device = "cpu"))]
     fn load(py: Python<'_>, run_dir: PathBuf, device: &str) -> PyResult<Model> {
-        if !run_dir.is_dir() {
-            return Err(PyFileNotFoundError::new_err(format!(
-                "run folder {} does not exist (pass the --out folder of `hyperpose train`)",
-                run_dir.display()
-            )));
-        }
-        for file in ["state.json", "weights.safetensors"] {
-            if !run_dir.join(file).is_file() {
-                return Err(PyFileNotFoundError::new_err(format!(
-                    "run folder {} has no {file}: is it a finished `hyperpose train` run?",
-                    run_dir.display()
-                )));
-            }
-        }
         let dev = hyperpose_model::train::device_for(device).map_err(|e| PyValueError::new_err(e.to_string()))?;
-        let predictor = py
-            .detach(|| Predictor::load(&run_dir, &dev))
-            .map_err(|e| PyValueError::new_err(format!("cannot load the run {}: {e}", run_dir.display())))?;
+        let predictor = py.detach(|| Predictor::load(&run_dir, &dev)).map_err(|e| match e {
+            ModelError::NotFound { .. } => PyFileNotFoundError::new_err(e.to_string()),
+            e => PyValueError::new_err(format!("cannot load the run {}: {e}", run_dir.display())),
+        })?;
         Ok(Model { predictor, run_dir, device: device.to_string() })
     }
 
@@ -297,14 +284,13 @@ impl Model {
         let imgs = self::images(images)?;
         let b = boxes(bbox, &imgs)?;
         let crops = self.prepared(&imgs, &b);
-        let rows = self.grid_densities(py, &crops, grid, &imgs.names)?;
         let found = py
             .detach(|| {
-                rows.into_iter()
-                    .map(|row| {
-                        let d = GridDensity::from_logits(row).map_err(|e| e.to_string())?;
-                        top_modes(grid, &d, k, min_separation_deg.to_radians(), f64::INFINITY)
-                            .map_err(|e| e.to_string())
+                crops
+                    .iter()
+                    .zip(&imgs.names)
+                    .map(|(c, name)| {
+                        self.predictor.modes(c, grid, k, min_separation_deg).map_err(|e| format!("{name}: {e}"))
                     })
                     .collect::<Result<Vec<_>, String>>()
             })

@@ -1,8 +1,20 @@
 //! `hyperpose`: estimate, train and inspect probability distributions over 3D
-//! rotations from images (HyperPosePDF). This binary only parses arguments; the
-//! work lives in the library crates.
+//! rotations from images (HyperPosePDF). This binary only parses arguments and prints
+//! results; the work lives in the library crates (`hyperpose-workflows` and below).
 
-use hyperpose_cli as cmd;
+/// One module per subcommand: its flags (clap) and the library call they become.
+mod cmd {
+    pub mod bench;
+    pub mod data;
+    pub mod demo;
+    pub mod eval;
+    pub mod grid;
+    pub mod plot;
+    pub mod predict;
+    pub mod quality;
+    pub mod render;
+    pub mod train;
+}
 
 use clap::{Parser, Subcommand};
 

@@ -5,7 +5,7 @@
 use std::path::Path;
 use std::process::{Command, Stdio};
 
-use hyperpose_model::predict::Predictor;
+use hyperpose_model::predict::{PredictOptions, Predictor};
 
 fn hyperpose() -> Command {
     let mut c = Command::new(env!("CARGO_BIN_EXE_hyperpose"));
@@ -77,6 +77,25 @@ fn eval_predict_and_the_predictor_agree() {
     let max = density.iter().copied().fold(f32::NEG_INFINITY, f32::max);
     assert!((predicted - f64::from(max)).abs() < 1e-4, "predict {predicted}, library {max}");
     assert!(Path::new(&d.join("run/weights.safetensors")).is_file());
+
+    // The whole report: `Predictor::predict` (what the command calls) gives predict --json's
+    // entropy, mode count and top modes, and `Predictor::modes` the same modes.
+    let options = PredictOptions::default();
+    let library = predictor.predict(&crop, &grid, &options).unwrap();
+    assert!((p["entropy"].as_f64().unwrap() - library.entropy).abs() < 1e-6, "{p} vs {}", library.entropy);
+    assert_eq!(p["num_modes"].as_u64().unwrap() as usize, library.num_modes);
+    let listed = p["top_modes"].as_array().unwrap();
+    let modes = predictor.modes(&crop, &grid, options.top_k, options.min_separation_deg).unwrap();
+    assert_eq!(listed.len(), library.top_modes.len());
+    assert_eq!(modes, library.top_modes);
+    for (json, m) in listed.iter().zip(&modes) {
+        assert!((json["log_density"].as_f64().unwrap() - m.log_density).abs() < 1e-6);
+        let r = so3_grid::to_row_major(&m.rotation);
+        let rows = json["rotation"].as_array().unwrap().iter().flat_map(|row| row.as_array().unwrap().clone());
+        for (a, b) in rows.zip(r) {
+            assert!((a.as_f64().unwrap() - b).abs() < 1e-12);
+        }
+    }
 
     // --device cuda without CUDA (this build or this machine): one line, nothing written.
     if !Path::new("/proc/driver/nvidia/version").exists() {

@@ -1,13 +1,14 @@
 //! `hyperpose data`: list and count the examples of a dataset.
 
 use std::io::{BufWriter, ErrorKind, Write};
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::{Context, Result};
 use hyperpose_data::{pascal3d, symsol, Split};
 
 /// Which dataset a path holds.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum Dataset {
     /// SYMSOL: a TFDS `symmetric_solids` folder, `symsol_dataset.zip`, or its extracted folder.
     Symsol,
@@ -30,15 +31,9 @@ impl Dataset {
     }
 }
 
-/// Output format of `data list`.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum Format {
-    /// One JSON object per line.
-    Jsonl,
-}
-
 /// A dataset split.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum SplitArg {
     /// The training split.
     Train,
@@ -55,86 +50,27 @@ impl From<SplitArg> for Split {
     }
 }
 
-/// Inspect a dataset the way training and evaluation read it.
-#[derive(clap::Args, Debug)]
-pub struct Args {
-    /// What to do.
-    #[command(subcommand)]
-    pub command: DataCommand,
-}
-
-/// `data` subcommands.
-#[derive(clap::Subcommand, Debug)]
-pub enum DataCommand {
-    /// Print one JSON object per example. Every format has {"object" (shape, class or object
-    /// name), "image" (the file, or null inside TFDS records), "bbox" (null without one),
-    /// "rotation" (9 floats, row-major, object to camera), "num_equivalent"}. SYMSOL adds
-    /// "label", "shape", "equivalent_sum" and "image_sha256" (of the decoded RGB8 pixels,
-    /// row-major HWC); Pascal3D+ adds "class", "azimuth", "elevation", "theta" and "easy", and
-    /// its bbox is the annotation's own (1-based pixels [x1, y1, x2, y2]); folder and BOP boxes
-    /// are [x0, y0, x1, y1] in pixel edges.
-    List(ListArgs),
-    /// Print the number of examples per split and shape (SYMSOL), class (Pascal3D+) or object
-    /// (folder, BOP), as JSON.
-    Stats(StatsArgs),
-}
-
-/// Arguments of `data list`.
-#[derive(clap::Args, Debug)]
-pub struct ListArgs {
+/// What `hyperpose data list` lists.
+#[derive(Debug, Clone)]
+pub struct ListRequest {
     /// Dataset kind.
-    #[arg(long, value_enum)]
     pub dataset: Dataset,
     /// Dataset path.
     pub path: PathBuf,
     /// Split to list.
-    #[arg(long, value_enum, default_value_t = SplitArg::Test)]
     pub split: SplitArg,
     /// SYMSOL shapes: `symsol1`, `symsol2`, `all`, or names like `cube,cone`.
-    #[arg(long, default_value = "all")]
     pub shapes: String,
     /// Pascal3D+ classes: `all` or names like `car,chair`.
-    #[arg(long, default_value = "all")]
     pub classes: String,
-    /// Folder or BOP objects: names (folder) or ids such as `1,5` (BOP). Default: all.
-    #[arg(long)]
+    /// Folder or BOP objects (names or ids); `None`: all.
     pub objects: Option<String>,
     /// BOP: keep object instances with at least this visible fraction.
-    #[arg(long, value_name = "FRACTION", default_value_t = hyperpose_model::config::DEFAULT_MIN_VISIB_FRACT)]
     pub min_visib: f64,
-    /// BOP: the split folder to list (test, train_pbr, test_primesense, …), overriding --split.
-    #[arg(long)]
+    /// BOP: the split folder to list, overriding `split`.
     pub bop_split: Option<String>,
-    /// Output format.
-    #[arg(long, value_enum, default_value_t = Format::Jsonl)]
-    pub format: Format,
-    /// Stop after this many examples (default: all).
-    #[arg(long)]
+    /// Stop after this many examples.
     pub limit: Option<usize>,
-}
-
-/// Arguments of `data stats`.
-#[derive(clap::Args, Debug)]
-pub struct StatsArgs {
-    /// Dataset kind.
-    #[arg(long, value_enum)]
-    pub dataset: Dataset,
-    /// Dataset path.
-    pub path: PathBuf,
-    /// Pascal3D+ classes: `all` or names like `car,chair`.
-    #[arg(long, default_value = "all")]
-    pub classes: String,
-    /// BOP: keep object instances with at least this visible fraction.
-    #[arg(long, value_name = "FRACTION", default_value_t = hyperpose_model::config::DEFAULT_MIN_VISIB_FRACT)]
-    pub min_visib: f64,
-}
-
-/// Runs a `data` subcommand.
-pub fn run(args: Args) -> Result<()> {
-    match args.command {
-        DataCommand::List(a) => list(a),
-        DataCommand::Stats(a) => stats(a),
-    }
 }
 
 /// Writes a line, treating a closed pipe (`| head`) as the end of output.
@@ -146,10 +82,11 @@ fn emit(out: &mut impl Write, line: &serde_json::Value) -> Result<bool> {
     }
 }
 
-fn list(a: ListArgs) -> Result<()> {
-    let Format::Jsonl = a.format;
+/// Writes one JSON object per example of the dataset to `out`, as training and evaluation
+/// read it; a closed pipe (`| head`) ends the listing quietly.
+pub fn list(a: &ListRequest, out: impl Write) -> Result<()> {
     let limit = a.limit.unwrap_or(usize::MAX);
-    let mut out = BufWriter::new(std::io::stdout().lock());
+    let mut out = BufWriter::new(out);
     match a.dataset {
         Dataset::Symsol => {
             let shapes = symsol::parse_shapes(&a.shapes)?;
@@ -196,20 +133,23 @@ fn list(a: ListArgs) -> Result<()> {
     }
 }
 
-fn stats(a: StatsArgs) -> Result<()> {
+/// The number of examples per split and shape (SYMSOL), class (Pascal3D+) or object
+/// (folder, BOP), with a total per split; a split the dataset lacks is `null` (with a
+/// warning on stderr).
+pub fn stats(dataset: Dataset, path: &Path, classes: &str, min_visib: f64) -> Result<serde_json::Value> {
     let mut report = serde_json::Map::new();
     for split in [Split::Train, Split::Test] {
-        let counts: Result<serde_json::Map<String, serde_json::Value>, hyperpose_data::DataError> = match a.dataset {
-            Dataset::Symsol => symsol::count_shapes(&a.path, split)
+        let counts: Result<serde_json::Map<String, serde_json::Value>, hyperpose_data::DataError> = match dataset {
+            Dataset::Symsol => symsol::count_shapes(path, split)
                 .map(|c| c.into_iter().map(|(s, n)| (s.name().to_string(), n.into())).collect()),
-            Dataset::Pascal3d => pascal3d::parse_classes(&a.classes)
-                .and_then(|classes| pascal3d::count_classes(&a.path, split, &classes))
+            Dataset::Pascal3d => pascal3d::parse_classes(classes)
+                .and_then(|classes| pascal3d::count_classes(path, split, &classes))
                 .map(|c| c.into_iter().map(|(k, n)| (k, n.into())).collect()),
-            Dataset::Folder => hyperpose_data::folder::count_objects(&a.path, split)
+            Dataset::Folder => hyperpose_data::folder::count_objects(path, split)
                 .map(|c| c.into_iter().map(|(k, n)| (k, n.into())).collect()),
             Dataset::Bop => {
-                let options = hyperpose_data::bop::BopOptions { min_visib_fract: a.min_visib, ..Default::default() };
-                hyperpose_data::bop::count_objects(&a.path, split.name(), &options)
+                let options = hyperpose_data::bop::BopOptions { min_visib_fract: min_visib, ..Default::default() };
+                hyperpose_data::bop::count_objects(path, split.name(), &options)
                     .map(|c| c.into_iter().map(|(k, n)| (k, n.into())).collect())
             }
         };
@@ -228,8 +168,7 @@ fn stats(a: StatsArgs) -> Result<()> {
         }
     }
     if report.values().all(|v| v.is_null()) {
-        anyhow::bail!("{}: neither split could be read", a.path.display());
+        anyhow::bail!("{}: neither split could be read", path.display());
     }
-    println!("{}", serde_json::to_string_pretty(&serde_json::Value::Object(report))?);
-    Ok(())
+    Ok(serde_json::Value::Object(report))
 }

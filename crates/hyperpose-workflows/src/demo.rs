@@ -14,51 +14,75 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use crate::common::{check_grid_level, image_features, load_checkpoint, write_atomic};
-use crate::eval::LikelihoodArg;
+use crate::common::{check_grid_level, load_predictor, write_atomic};
 
-/// Render, train, evaluate and plot in one command (no data, no network needed).
+/// The demo's settings ([`DemoConfig::new`] gives `hyperpose demo`'s defaults).
 ///
-/// Everything lands in `--out`: the checkpoint (config.toml, weights.safetensors,
+/// Everything lands in `out`: the checkpoint (config.toml, weights.safetensors,
 /// state.json, optimizer.safetensors), metrics.jsonl (training log), metrics.json
 /// (evaluation), curves.png, plots/*.png and report.md, which links them all.
-#[derive(clap::Args, Debug)]
-pub struct Args {
+#[derive(Debug, Clone)]
+pub struct DemoConfig {
     /// Training budget in minutes of wall-clock time; the learning-rate schedule is
     /// planned to end there (the number of iterations comes from a timed step).
-    #[arg(long, default_value_t = 10.0)]
     pub minutes: f64,
-    /// Train exactly this many iterations instead of planning them from --minutes.
-    #[arg(long)]
+    /// Train exactly this many iterations instead of planning them from `minutes`.
     pub iterations: Option<u64>,
     /// Output folder.
-    #[arg(long, default_value = "runs/demo")]
     pub out: PathBuf,
     /// Held-out test renders per shape (from a seed the training never uses).
-    #[arg(long, default_value_t = 20)]
     pub test_per_shape: usize,
     /// Grid level of the evaluation (4: 294 912 rotations; 5 is the papers' 2.36 M grid).
-    #[arg(long, default_value_t = 4)]
     pub grid_level: u32,
     /// Image side in pixels, for training and test renders.
-    #[arg(long, default_value_t = 64)]
     pub image_size: usize,
     /// Random seed of the training run.
-    #[arg(long, default_value_t = 0)]
     pub seed: u64,
     /// Replace an existing demo folder.
-    #[arg(long)]
     pub force: bool,
     /// Print only the final summary.
-    #[arg(long, short)]
     pub quiet: bool,
+}
+
+impl DemoConfig {
+    /// `hyperpose demo --out OUT`'s defaults: 10 minutes, 20 test renders per shape, level 4,
+    /// 64², seed 0.
+    pub fn new(out: impl Into<PathBuf>) -> DemoConfig {
+        DemoConfig {
+            minutes: 10.0,
+            iterations: None,
+            out: out.into(),
+            test_per_shape: 20,
+            grid_level: 4,
+            image_size: 64,
+            seed: 0,
+            force: false,
+            quiet: false,
+        }
+    }
+}
+
+/// What [`run_demo`] wrote and measured.
+#[derive(Debug, Clone)]
+pub struct DemoOutcome {
+    /// Wall-clock minutes of the whole demo.
+    pub minutes: f64,
+    /// The Markdown report.
+    pub report: PathBuf,
+    /// The evaluation JSON.
+    pub metrics_json: PathBuf,
+    /// The held-out test renders.
+    pub data: PathBuf,
+    /// The evaluation's mean row (`log_likelihood`, `spread_deg`, …).
+    pub mean: Option<serde_json::Value>,
 }
 
 /// The test renders' seed: far from any training seed, so no test image is trained on.
 const TEST_SEED: u64 = 0x7E57_5EED;
 
-/// Runs the demo.
-pub fn run(args: Args) -> Result<()> {
+/// Renders a held-out test set, trains within the budget, evaluates, draws and writes the
+/// report, all into `args.out`.
+pub fn run_demo(args: &DemoConfig) -> Result<DemoOutcome> {
     if !(args.minutes.is_finite() && args.minutes > 0.0) {
         bail!("--minutes must be a positive number, got {}", args.minutes);
     }
@@ -77,15 +101,13 @@ pub fn run(args: Args) -> Result<()> {
     // 1. The held-out test set, in the TFDS layout every command reads.
     let data = args.out.join("data");
     say(format!("[1/5] rendering {} test images per SYMSOL I shape into {}", args.test_per_shape, data.display()));
-    crate::render::run(crate::render::Args {
-        format: crate::render::RenderFormat::Tfds,
+    crate::render::render(&crate::render::RenderRequest {
         shapes: "symsol1".into(),
         train: 0,
         test: args.test_per_shape,
         size: args.image_size as u32,
         seed: TEST_SEED,
-        out: data.clone(),
-        quiet: true,
+        ..crate::render::RenderRequest::new(&data)
     })
     .context("rendering the demo's test set")?;
 
@@ -137,42 +159,21 @@ pub fn run(args: Args) -> Result<()> {
     // 3. Evaluate on the held-out renders.
     let metrics_json = args.out.join("metrics.json");
     say(format!("[3/5] evaluating on the level-{} grid", args.grid_level));
-    crate::eval::run(crate::eval::Args {
-        checkpoint: args.out.clone(),
+    let metrics = crate::eval::evaluate(&crate::eval::EvalRequest {
         data: Some(data.clone()),
-        data_format: None,
-        split: "test".into(),
-        classes: None,
-        objects: None,
-        min_visib: None,
         grid_level: args.grid_level,
         shapes: Some("symsol1".into()),
-        limit: None,
-        synthetic_per_shape: args.test_per_shape,
-        likelihood: LikelihoodArg::Exact,
-        refine: false,
-        plots: Vec::new(),
-        device: "cpu".into(),
-        out: metrics_json.clone(),
         quiet: true,
+        ..crate::eval::EvalRequest::new(&args.out, &metrics_json)
     })
-    .context("evaluating the demo run")?;
-    let metrics: serde_json::Value = serde_json::from_slice(
-        &std::fs::read(&metrics_json).with_context(|| format!("cannot read {}", metrics_json.display()))?,
-    )
-    .with_context(|| format!("{} is not JSON", metrics_json.display()))?;
+    .context("evaluating the demo run")?
+    .json;
 
     // 4. Pictures: one distribution per shape, and the training curves.
     say("[4/5] drawing distributions and training curves".into());
     let plots = draw_distributions(&args.out, &data, args.grid_level, &Shape::SYMSOL1, &args.out.join("plots"))?;
-    crate::plot::run(crate::plot::Args {
-        command: crate::plot::PlotCommand::Curves(crate::plot::CurvesArgs {
-            run_dir: args.out.clone(),
-            out: Some(args.out.join("curves.png")),
-            dpi: 100.0,
-        }),
-    })
-    .context("drawing the training curves")?;
+    crate::plot::plot_curves(&args.out, Some(&args.out.join("curves.png")), 100.0)
+        .context("drawing the training curves")?;
 
     // 5. The report.
     let report = args.out.join("report.md");
@@ -189,29 +190,13 @@ pub fn run(args: Args) -> Result<()> {
     write_atomic(&report, text.as_bytes())?;
     say("[5/5] report written".into());
 
-    println!(
-        "HyperPose demo finished in {:.1} min. Everything is in {}:",
-        started.elapsed().as_secs_f64() / 60.0,
-        args.out.display()
-    );
-    println!("  report      {}", report.display());
-    println!("  evaluation  {}", metrics_json.display());
-    println!("  checkpoint  {} (config.toml, weights.safetensors, state.json)", args.out.display());
-    println!(
-        "  training    {} and {}",
-        args.out.join("metrics.jsonl").display(),
-        args.out.join("curves.png").display()
-    );
-    println!("  plots       {}", args.out.join("plots").display());
-    println!("  test data   {}", data.display());
-    if let Some(mean) = metrics.get("mean") {
-        println!(
-            "mean log likelihood {:.2}, spread {:.1}° (uniform: −2.29; IPDF's full-scale SYMSOL I: 4.10)",
-            mean["log_likelihood"].as_f64().unwrap_or(f64::NAN),
-            mean["spread_deg"].as_f64().unwrap_or(f64::NAN)
-        );
-    }
-    Ok(())
+    Ok(DemoOutcome {
+        minutes: started.elapsed().as_secs_f64() / 60.0,
+        report,
+        metrics_json,
+        data,
+        mean: metrics.get("mean").cloned(),
+    })
 }
 
 /// Refuses to mix a new demo into an old one unless `--force`.
@@ -229,7 +214,8 @@ fn prepare_out(out: &Path, force: bool) -> Result<()> {
 }
 
 /// One plotted test image.
-pub(crate) struct PlotFile {
+#[derive(Debug, Clone)]
+pub struct PlotFile {
     /// Shape name.
     pub shape: &'static str,
     /// The PNG written.
@@ -239,17 +225,10 @@ pub(crate) struct PlotFile {
 /// Draws the first test image of every shape in `shapes` (in the order the data holds them)
 /// with `run`'s density and the annotations, into `dir/{shape}.png`. The same data folder
 /// gives the same images for every run, so plots of two models compare image by image.
-pub(crate) fn draw_distributions(
-    run: &Path,
-    data: &Path,
-    level: u32,
-    shapes: &[Shape],
-    dir: &Path,
-) -> Result<Vec<PlotFile>> {
+pub fn draw_distributions(run: &Path, data: &Path, level: u32, shapes: &[Shape], dir: &Path) -> Result<Vec<PlotFile>> {
     std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let (model, cfg) = load_checkpoint(run)?;
+    let predictor = load_predictor(run, "cpu")?;
     let grid = HopfGrid::new(level)?;
-    let rotations = grid.rotations_row_major_f32();
     let source = DataSource::Symsol { path: data.to_path_buf(), split: Split::Test, shapes: shapes.to_vec() };
     let mut done = Vec::new();
     let mut files = Vec::new();
@@ -259,11 +238,9 @@ pub(crate) fn draw_distributions(
             continue;
         }
         done.push(example.shape);
-        let features = image_features(&model, &example.image, cfg.image_size)?;
-        let logits = model.logits_on_grid(&features, &grid, &rotations)?;
-        let logits = logits.first().context("the model returned no density")?;
+        let density = predictor.density(&example.image, &grid)?;
         let path = dir.join(format!("{}.png", example.shape.name()));
-        crate::plot::save_density_plot(&path, &grid, logits, &example.equivalent, Some(&example.image))?;
+        crate::plot::save_density_plot(&path, &grid, density.logits(), &example.equivalent, Some(&example.image))?;
         files.push(PlotFile { shape: example.shape.name(), path });
         if done.len() == shapes.len() {
             break;

@@ -5,11 +5,12 @@ use hyperpose_model::checkpoint::atomic_write_with;
 use hyperpose_model::ModelError;
 use so3_grid::{HopfGrid, MAX_LEVEL};
 use std::io::Write;
-use std::path::{Path, PathBuf};
+use std::path::Path;
 use std::time::Instant;
 
 /// Element type of the written array.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum Dtype {
     /// 64-bit floats (`<f8`), exact to the grid's construction.
     F64,
@@ -17,61 +18,46 @@ pub enum Dtype {
     F32,
 }
 
-/// Write Implicit-PDF's equivolumetric SO(3) grid as a NumPy `.npy` array of shape
-/// [N, 3, 3] (C order, rotation `index = tilt·npix + pixel`), N = 72·8^level.
-#[derive(clap::Args, Debug)]
-pub struct Args {
-    /// Grid level, 0 to 6: 72, 576, 4 608, 36 864, 294 912, 2 359 296 or 18 874 368 rotations.
-    #[arg(long, default_value_t = 5)]
-    pub level: u32,
-    /// Output file; load it with `numpy.load`.
-    #[arg(long, default_value = "grid.npy")]
-    pub out: PathBuf,
-    /// Element type.
-    #[arg(long, value_enum, default_value_t = Dtype::F64)]
-    pub dtype: Dtype,
-    /// Print nothing but errors.
-    #[arg(long, short)]
-    pub quiet: bool,
+/// What [`write_grid`] wrote.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct GridWritten {
+    /// Rotations.
+    pub rotations: usize,
+    /// Bytes of array data.
+    pub bytes: usize,
+    /// Seconds to build the grid.
+    pub built_seconds: f64,
+    /// Seconds in all, writing included.
+    pub seconds: f64,
 }
 
-/// Builds the grid, writes it atomically (temporary file, then rename) and reports
-/// its size and the time taken.
-pub fn run(args: Args) -> Result<()> {
-    if args.level > MAX_LEVEL {
-        bail!("grid level {} is out of range: use --level 0 to {MAX_LEVEL}", args.level);
+/// Writes Implicit-PDF's equivolumetric grid of `level` to `out` as a NumPy `.npy` array
+/// `[N, 3, 3]` (C order, rotation `index = tilt·npix + pixel`), atomically (temporary file,
+/// then rename).
+pub fn write_grid(level: u32, dtype: Dtype, out: &Path) -> Result<GridWritten> {
+    if level > MAX_LEVEL {
+        bail!("grid level {level} is out of range: use --level 0 to {MAX_LEVEL}");
     }
     let start = Instant::now();
-    let grid = HopfGrid::new(args.level)?;
+    let grid = HopfGrid::new(level)?;
     let n = grid.len();
-    let bytes = match args.dtype {
+    let (built, bytes) = match dtype {
         Dtype::F64 => {
             let mut buf = vec![0f64; 9 * n];
             grid.write_row_major_f64(&mut buf);
             let built = start.elapsed();
-            write_npy(&args.out, n, &buf)?;
+            write_npy(out, n, &buf)?;
             (built, 8 * buf.len())
         }
         Dtype::F32 => {
             let mut buf = vec![0f32; 9 * n];
             grid.write_row_major_f32(&mut buf);
             let built = start.elapsed();
-            write_npy(&args.out, n, &buf)?;
+            write_npy(out, n, &buf)?;
             (built, 4 * buf.len())
         }
     };
-    if !args.quiet {
-        println!(
-            "wrote {} rotations (level {}, {} MB) to {} in {:.3} s (grid built in {:.3} s)",
-            n,
-            args.level,
-            bytes.1 / 1_000_000,
-            args.out.display(),
-            start.elapsed().as_secs_f64(),
-            bytes.0.as_secs_f64()
-        );
-    }
-    Ok(())
+    Ok(GridWritten { rotations: n, bytes, built_seconds: built.as_secs_f64(), seconds: start.elapsed().as_secs_f64() })
 }
 
 /// The `.npy` header `numpy.save` writes for a C-order `[n, 3, 3]` array of `descr`: format
@@ -135,7 +121,8 @@ mod tests {
         let dir = std::env::temp_dir().join(format!("hyperpose-grid-test-{}", std::process::id()));
         std::fs::create_dir_all(&dir).unwrap();
         let out = dir.join("g.npy");
-        run(Args { level: 1, out: out.clone(), dtype: Dtype::F64, quiet: true }).unwrap();
+        let w = write_grid(1, Dtype::F64, &out).unwrap();
+        assert_eq!((w.rotations, w.bytes), (576, 576 * 9 * 8));
         let bytes = std::fs::read(&out).unwrap();
         let npy = npyz::NpyFile::new(&bytes[..]).unwrap();
         assert_eq!(npy.shape(), &[576, 3, 3]);
@@ -152,11 +139,10 @@ mod tests {
 
     #[test]
     fn unwritable_path_is_a_clear_error() {
-        let err =
-            run(Args { level: 0, out: "/nonexistent-dir/x/g.npy".into(), dtype: Dtype::F32, quiet: true }).unwrap_err();
+        let err = write_grid(0, Dtype::F32, "/nonexistent-dir/x/g.npy".as_ref()).unwrap_err();
         let msg = format!("{err:#}");
         assert!(msg.contains("/nonexistent-dir/x/g.npy"), "{msg}");
-        let err = run(Args { level: 7, out: "g.npy".into(), dtype: Dtype::F32, quiet: true }).unwrap_err();
+        let err = write_grid(7, Dtype::F32, "g.npy".as_ref()).unwrap_err();
         assert!(err.to_string().contains("--level 0 to 6"), "{err}");
     }
 }

@@ -16,98 +16,118 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use crate::common::{
-    check_grid_level, check_output_path, data_format, data_source, image_features, load_checkpoint_on, parse_objects,
-    progress_bar, write_atomic, CandleDensity, Selection,
+    check_grid_level, check_output_path, data_format, data_source, load_predictor, parse_objects, progress_bar,
+    write_atomic, Selection,
 };
+use hyperpose_model::predict::ModelDensity;
 
 /// Offset between the training seed and the seed of held-out synthetic renders, so that
 /// evaluation images are never training images.
 pub const HELD_OUT_SEED_OFFSET: u64 = 0x4845_4C44_4F55_5421;
 
 /// How the log likelihood is taken at the annotations.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
-pub enum LikelihoodArg {
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
+pub enum Likelihood {
     /// The model's density at each annotated rotation itself.
+    #[default]
     Exact,
     /// The density of the nearest grid point (IPDF; compare with published tables).
     NearestGrid,
 }
 
-impl From<LikelihoodArg> for LikelihoodMode {
-    fn from(l: LikelihoodArg) -> Self {
+impl From<Likelihood> for LikelihoodMode {
+    fn from(l: Likelihood) -> Self {
         match l {
-            LikelihoodArg::Exact => LikelihoodMode::Exact,
-            LikelihoodArg::NearestGrid => LikelihoodMode::NearestGrid,
+            Likelihood::Exact => LikelihoodMode::Exact,
+            Likelihood::NearestGrid => LikelihoodMode::NearestGrid,
         }
     }
 }
 
-/// Evaluate a trained run: log likelihood, spread, Acc@15, Acc@30 and median error per shape.
-#[derive(clap::Args, Debug)]
-pub struct Args {
-    /// Run folder written by `hyperpose train` (config, state.json, weights.safetensors).
-    #[arg(long)]
+/// What to evaluate and how: `hyperpose eval`'s options ([`EvalRequest::new`] gives its
+/// defaults).
+#[derive(Debug, Clone)]
+pub struct EvalRequest {
+    /// Run folder written by `hyperpose train`.
     pub checkpoint: PathBuf,
-    /// Dataset: SYMSOL (TFDS folder, raw folder or zip), a Pascal3D+ root, a folder with
-    /// annotations.jsonl, or a BOP dataset (say which with --data-format). Without it:
-    /// held-out synthetic renders.
-    #[arg(long)]
+    /// Dataset (SYMSOL, Pascal3D+, folder or BOP); `None`: held-out synthetic renders.
     pub data: Option<PathBuf>,
-    /// What --data holds: symsol, pascal3d, folder or bop. [default: folder when --data holds
-    /// annotations.jsonl, else the run's data_format]
-    #[arg(long)]
+    /// What `data` holds (`symsol`, `pascal3d`, `folder`, `bop`); `None`: folder when it
+    /// holds annotations.jsonl, else the run's format.
     pub data_format: Option<String>,
-    /// Dataset split: train or test; for BOP also a split folder's name (test_primesense, …).
-    /// Pascal3D+'s test split is the common protocol's: VOC2012 val, easy objects only.
-    #[arg(long, default_value = "test")]
+    /// `train`, `test`, or a BOP split folder's name.
     pub split: String,
-    /// Pascal3D+ classes: `all` or names such as `car,chair`. [default: the run's, else all]
-    #[arg(long)]
+    /// Pascal3D+ classes (`all` or `car,chair`); `None`: the run's, else all.
     pub classes: Option<String>,
-    /// Folder or BOP objects: names (folder) or ids such as `1,5` (BOP). [default: the run's,
-    /// else all]
-    #[arg(long)]
+    /// Folder object names or BOP ids; `None`: the run's when it trained on this kind of data.
     pub objects: Option<String>,
-    /// BOP: keep object instances with at least this visible fraction. [default: the run's,
-    /// else 0.1]
-    #[arg(long, value_name = "FRACTION")]
+    /// BOP's visible-fraction threshold; `None`: the run's, else 0.1.
     pub min_visib: Option<f64>,
-    /// Evaluation grid level, 0 to 6 (5: 2 359 296 rotations, the SYMSOL protocol).
-    #[arg(long, default_value_t = 5)]
+    /// Grid level, 0 to 6.
     pub grid_level: u32,
-    /// Shapes to evaluate (`symsol1`, `symsol2`, `all` or names such as `cube,cone`);
-    /// default: the shapes the run was trained on.
-    #[arg(long)]
+    /// Shapes (`symsol1`, `cube,cone`, …); `None`: the run's.
     pub shapes: Option<String>,
-    /// Evaluate at most this many images (in dataset order).
-    #[arg(long)]
+    /// At most this many images, in dataset order.
     pub limit: Option<usize>,
-    /// Held-out synthetic renders per shape when no --data is given.
-    #[arg(long, default_value_t = 20)]
+    /// Held-out synthetic renders per shape when there is no `data`.
     pub synthetic_per_shape: usize,
-    /// Log likelihood at the annotations themselves or at their nearest grid points.
-    #[arg(long, value_enum, default_value_t = LikelihoodArg::Exact)]
-    pub likelihood: LikelihoodArg,
-    /// Refine the grid argmax by gradient ascent on the logit (IPDF: 100 steps of 1e-4).
-    #[arg(long)]
+    /// Exact or nearest-grid log likelihood.
+    pub likelihood: Likelihood,
+    /// Refine the grid argmax by gradient ascent (IPDF: 100 steps of 1e-4).
     pub refine: bool,
-    /// Draw the first N evaluated images with their densities and annotations into DIR
-    /// (`DIR/0000-cube.png`, …): `--plots DIR N`.
-    #[arg(long, num_args = 2, value_names = ["DIR", "N"])]
-    pub plots: Vec<String>,
-    /// Device for the model: cpu or cuda (a `cuda` build; the grid's logsumexp and the
-    /// metrics stay on the CPU).
-    #[arg(long, default_value = "cpu")]
+    /// Draw the first N images with their densities into this folder (created).
+    pub plots: Option<(PathBuf, usize)>,
+    /// `cpu` or `cuda`.
     pub device: String,
-    /// Output JSON file (written atomically at the end).
-    #[arg(long)]
+    /// The JSON report, written atomically at the end.
     pub out: PathBuf,
-    /// No progress bar and no table.
-    #[arg(long, short)]
+    /// No progress.
     pub quiet: bool,
 }
 
-/// What `--out` receives: the report plus how it was made.
+impl EvalRequest {
+    /// `hyperpose eval --checkpoint CHECKPOINT --out OUT`'s defaults: the test split of
+    /// 20 held-out synthetic renders per shape, level 5, exact likelihood, on the CPU.
+    pub fn new(checkpoint: impl Into<PathBuf>, out: impl Into<PathBuf>) -> EvalRequest {
+        EvalRequest {
+            checkpoint: checkpoint.into(),
+            data: None,
+            data_format: None,
+            split: "test".into(),
+            classes: None,
+            objects: None,
+            min_visib: None,
+            grid_level: 5,
+            shapes: None,
+            limit: None,
+            synthetic_per_shape: 20,
+            likelihood: Likelihood::Exact,
+            refine: false,
+            plots: None,
+            device: "cpu".into(),
+            out: out.into(),
+            quiet: false,
+        }
+    }
+}
+
+/// What [`evaluate`] measured (and wrote to the request's `out`).
+#[derive(Debug, Clone)]
+pub struct Evaluation {
+    /// Per-class and mean metrics.
+    pub report: Report,
+    /// The JSON document written: the report plus how it was made.
+    pub json: serde_json::Value,
+    /// Images evaluated.
+    pub images: usize,
+    /// Rotations of the grid.
+    pub grid_size: usize,
+    /// Wall-clock seconds.
+    pub seconds: f64,
+}
+
+/// What the JSON report holds: the report plus how it was made.
 #[derive(Serialize)]
 struct EvalOutput<'a> {
     #[serde(flatten)]
@@ -122,26 +142,12 @@ struct EvalOutput<'a> {
     seconds: f64,
 }
 
-/// `--plots DIR N`: the folder (created) and how many images to draw.
-fn parse_plots(values: &[String]) -> Result<Option<(PathBuf, usize)>> {
-    match values {
-        [] => Ok(None),
-        [dir, n] => {
-            let n: usize = n.parse().with_context(|| format!("--plots DIR N: N must be a whole number, got `{n}`"))?;
-            let dir = PathBuf::from(dir);
-            std::fs::create_dir_all(&dir)
-                .with_context(|| format!("cannot create the plot folder {}", dir.display()))?;
-            Ok(Some((dir, n)))
-        }
-        _ => bail!("--plots takes a folder and a count: --plots DIR N"),
-    }
-}
-
-/// Runs the evaluation and writes the report.
-pub fn run(args: Args) -> Result<()> {
+/// Evaluates a run as `hyperpose eval` does and writes the JSON report atomically.
+pub fn evaluate(args: &EvalRequest) -> Result<Evaluation> {
     check_grid_level(args.grid_level)?;
     check_output_path(&args.out)?;
-    let (model, cfg) = load_checkpoint_on(&args.checkpoint, &args.device)?;
+    let predictor = load_predictor(&args.checkpoint, &args.device)?;
+    let cfg = predictor.config().clone();
     let shapes: Vec<Shape> = match &args.shapes {
         Some(spec) => parse_shapes(spec)?,
         None => parse_shapes(&cfg.shapes.join(","))?,
@@ -214,9 +220,11 @@ pub fn run(args: Args) -> Result<()> {
     let grid = HopfGrid::new(args.grid_level)?;
     let options = EvalOptions { likelihood: args.likelihood.into(), refine: args.refine.then(RefineOptions::default) };
     let evaluator = GridEvaluator::new(grid, options);
-    let density = CandleDensity(&model);
+    let density = ModelDensity(predictor.model());
 
-    let plots = parse_plots(&args.plots)?;
+    if let Some((dir, _)) = &args.plots {
+        std::fs::create_dir_all(dir).with_context(|| format!("cannot create the plot folder {}", dir.display()))?;
+    }
     let bar = progress_bar(total, args.quiet);
     // indicatif draws nothing off a terminal: logs get a plain line every tenth of the way.
     let plain = !args.quiet && !std::io::IsTerminal::is_terminal(&std::io::stderr());
@@ -228,14 +236,14 @@ pub fn run(args: Args) -> Result<()> {
         }
         let ex = example.with_context(|| format!("cannot read example {i}"))?;
         let what = || format!("example {i} ({})", ex.class);
-        let features = density.prepare(&image_features(&model, &ex.image, size).with_context(what)?)?;
+        let features = predictor.prepare(&ex.image).with_context(what)?;
         let annotations = AnnotationSet::new(ex.equivalent.clone()).map_err(anyhow::Error::from).with_context(what)?;
         let (m, grid_density) = evaluator
             .evaluate_with_density(&density, &features, &annotations)
             .map_err(|e| anyhow!("{e}"))
             .with_context(what)?;
         builder.add(&ex.class, m);
-        if let Some((dir, n)) = &plots {
+        if let Some((dir, n)) = &args.plots {
             if i < *n {
                 let path = dir.join(format!("{i:04}-{}.png", ex.class));
                 crate::plot::save_density_plot(
@@ -271,6 +279,7 @@ pub fn run(args: Args) -> Result<()> {
         bail!("no images were evaluated (empty dataset, --limit 0 or no example of the chosen shapes)");
     }
     let report = builder.finish()?;
+    let seconds = start.elapsed().as_secs_f64();
     let out = EvalOutput {
         report: &report,
         grid_level: args.grid_level,
@@ -280,24 +289,13 @@ pub fn run(args: Args) -> Result<()> {
         likelihood: options.likelihood,
         refine: args.refine,
         images: builder.len(),
-        seconds: start.elapsed().as_secs_f64(),
+        seconds,
     };
-    let mut json = serde_json::to_vec_pretty(&out)?;
-    json.push(b'\n');
-    write_atomic(&args.out, &json)?;
-    if !args.quiet {
-        print!("{}", report.markdown());
-        println!(
-            "\n{} images, grid level {} ({} rotations), log likelihood: {}; {:.1} s; wrote {}",
-            builder.len(),
-            args.grid_level,
-            evaluator.grid().len(),
-            options.likelihood,
-            out.seconds,
-            args.out.display()
-        );
-    }
-    Ok(())
+    let json = serde_json::to_value(&out)?;
+    let mut bytes = serde_json::to_vec_pretty(&json)?;
+    bytes.push(b'\n');
+    write_atomic(&args.out, &bytes)?;
+    Ok(Evaluation { images: builder.len(), grid_size: evaluator.grid().len(), seconds, json, report })
 }
 
 /// Images of `shapes` shapes in a TFDS split, from `dataset_info.json` (SYMSOL has the same
@@ -336,26 +334,8 @@ pub(crate) mod tests {
         run
     }
 
-    fn args(checkpoint: PathBuf, out: PathBuf) -> Args {
-        Args {
-            checkpoint,
-            data: None,
-            data_format: None,
-            split: "test".into(),
-            classes: None,
-            objects: None,
-            min_visib: None,
-            grid_level: 1,
-            shapes: None,
-            limit: None,
-            synthetic_per_shape: 2,
-            likelihood: LikelihoodArg::Exact,
-            refine: false,
-            plots: Vec::new(),
-            device: "cpu".into(),
-            out,
-            quiet: true,
-        }
+    fn args(checkpoint: PathBuf, out: PathBuf) -> EvalRequest {
+        EvalRequest { grid_level: 1, synthetic_per_shape: 2, quiet: true, ..EvalRequest::new(checkpoint, out) }
     }
 
     #[test]
@@ -363,7 +343,7 @@ pub(crate) mod tests {
         let dir = scratch("eval");
         let run_dir = tiny_run(&dir);
         let out = dir.join("eval.json");
-        run(args(run_dir.clone(), out.clone())).unwrap();
+        evaluate(&args(run_dir.clone(), out.clone())).unwrap();
         let v: serde_json::Value = serde_json::from_slice(&std::fs::read(&out).unwrap()).unwrap();
         assert_eq!(v["grid_level"], 1);
         assert_eq!(v["images"], 4);
@@ -380,13 +360,13 @@ pub(crate) mod tests {
         assert!(v["data"].as_str().unwrap().starts_with("synthetic"));
         // The nearest-grid mode and refinement run too, with --limit.
         let out2 = dir.join("eval2.json");
-        let a = Args {
-            likelihood: LikelihoodArg::NearestGrid,
+        let a = EvalRequest {
+            likelihood: Likelihood::NearestGrid,
             refine: true,
             limit: Some(1),
             ..args(run_dir, out2.clone())
         };
-        run(a).unwrap();
+        evaluate(&a).unwrap();
         let v2: serde_json::Value = serde_json::from_slice(&std::fs::read(&out2).unwrap()).unwrap();
         assert_eq!(v2["images"], 1);
         assert_eq!(v2["likelihood"], "nearest-grid");
@@ -401,18 +381,19 @@ pub(crate) mod tests {
         let empty = dir.join("empty");
         std::fs::create_dir_all(&empty).unwrap();
         std::fs::write(empty.join("state.json"), "{}").unwrap();
-        let msg = format!("{:#}", run(args(empty.clone(), out.clone())).unwrap_err());
+        let msg = format!("{:#}", evaluate(&args(empty.clone(), out.clone())).unwrap_err());
         assert!(msg.contains("weights.safetensors") && msg.contains("empty"), "{msg}");
         // Grid level out of range.
-        let msg = format!("{:#}", run(Args { grid_level: 9, ..args(empty.clone(), out.clone()) }).unwrap_err());
+        let msg =
+            format!("{:#}", evaluate(&EvalRequest { grid_level: 9, ..args(empty.clone(), out.clone()) }).unwrap_err());
         assert!(msg.contains("--grid-level 0 to 6"), "{msg}");
         // Output folder missing.
-        let msg = format!("{:#}", run(args(empty.clone(), dir.join("no/such/out.json"))).unwrap_err());
+        let msg = format!("{:#}", evaluate(&args(empty.clone(), dir.join("no/such/out.json"))).unwrap_err());
         assert!(msg.contains("does not exist"), "{msg}");
         // A dataset path that is not a dataset.
         let run_dir = tiny_run(&dir);
-        let a = Args { data: Some(dir.join("missing-dataset")), ..args(run_dir, out.clone()) };
-        let msg = format!("{:#}", run(a).unwrap_err());
+        let a = EvalRequest { data: Some(dir.join("missing-dataset")), ..args(run_dir, out.clone()) };
+        let msg = format!("{:#}", evaluate(&a).unwrap_err());
         assert!(msg.contains("missing-dataset"), "{msg}");
         assert!(!out.exists(), "nothing half-written");
         let leftovers: Vec<_> = std::fs::read_dir(&dir)

@@ -2,13 +2,10 @@
 //! and writing outputs (through `hyperpose-io`, which the library crates use too), progress.
 
 use anyhow::{anyhow, bail, Context, Result};
-use candle_core::Tensor;
 use hyperpose_data::{DataSource, Shape};
-use hyperpose_metrics::DensityModel;
-use hyperpose_model::density::PreparedImage;
 use hyperpose_model::predict::Predictor;
-use hyperpose_model::{DataFormat, Model, ModelError, TrainConfig};
-use so3_grid::{HopfGrid, MAX_LEVEL};
+use hyperpose_model::{BackboneKind, DataFormat, HeadConfig};
+use so3_grid::MAX_LEVEL;
 use std::path::Path;
 
 /// A comma-separated object list (`--objects mug,bowl` or `--objects 1,5`), empty parts dropped.
@@ -79,47 +76,27 @@ pub fn data_source(path: &Path, format: DataFormat, sel: &Selection) -> Result<D
     })
 }
 
-/// The candle model as a [`DensityModel`] whose input is one prepared image (its feature
-/// vector and generated MLP, see [`CandleDensity::prepare`]).
-pub struct CandleDensity<'a>(pub &'a Model);
-
-impl CandleDensity<'_> {
-    /// Prepares one image's features `[1, F]` for the many queries of an evaluation (the
-    /// hypernetwork's MLP is generated once, not per call).
-    pub fn prepare(&self, features: &Tensor) -> Result<PreparedImage> {
-        Ok(self.0.prepare(features)?)
-    }
-}
-
-impl DensityModel for CandleDensity<'_> {
-    type Input = PreparedImage;
-    type Error = ModelError;
-
-    fn logits(&self, image: &PreparedImage, rotations: &[[f32; 9]]) -> Result<Vec<f32>, ModelError> {
-        self.0.prepared_logits_at(image, rotations)
-    }
-
-    fn grid_logits(
-        &self,
-        image: &PreparedImage,
-        grid: &HopfGrid,
-        rotations: &[[f32; 9]],
-    ) -> Result<Vec<f32>, ModelError> {
-        self.0.prepared_logits_on_grid(image, grid, rotations)
-    }
-}
-
-/// Loads a run folder onto the CPU ([`hyperpose_model::predict::Predictor::load`], whose
-/// messages say what is missing).
-pub fn load_checkpoint(dir: &Path) -> Result<(Model, TrainConfig)> {
-    load_checkpoint_on(dir, "cpu")
-}
-
-/// [`load_checkpoint`] onto the device named `device` (`cpu` or `cuda`).
-pub fn load_checkpoint_on(dir: &Path, device: &str) -> Result<(Model, TrainConfig)> {
+/// Loads a run folder onto the device named `device` (`cpu` or `cuda`) as a [`Predictor`],
+/// whose messages say what is missing.
+pub fn load_predictor(dir: &Path, device: &str) -> Result<Predictor> {
     let device = hyperpose_model::train::device_for(device)?;
-    let p = Predictor::load(dir, &device).with_context(|| format!("cannot load the checkpoint {}", dir.display()))?;
-    Ok(p.into_parts())
+    Predictor::load(dir, &device).with_context(|| format!("cannot load the checkpoint {}", dir.display()))
+}
+
+/// A head by name with the default sizes: `hyper` (HyperPosePDF, hidden width 256) or `ipdf`
+/// (Implicit-PDF, 4 × 256).
+pub fn head_by_name(name: &str) -> Result<HeadConfig> {
+    Ok(match name {
+        "hyper" => HeadConfig::Hyper { hidden: 256 },
+        "ipdf" => HeadConfig::Ipdf { width: 256, layers: 4 },
+        other => bail!("--head {other}: expected hyper or ipdf"),
+    })
+}
+
+/// A ResNet by name: resnet18, resnet34, resnet50 or resnet101.
+pub fn backbone_by_name(name: &str) -> Result<BackboneKind> {
+    BackboneKind::parse(name)
+        .ok_or_else(|| anyhow!("--backbone {name}: expected resnet18, resnet34, resnet50 or resnet101"))
 }
 
 /// Checks a grid level.
@@ -128,12 +105,6 @@ pub fn check_grid_level(level: u32) -> Result<()> {
         bail!("grid level {level} is out of range: use --grid-level 0 to {MAX_LEVEL}");
     }
     Ok(())
-}
-
-/// The feature vector of one image, resized as the training loader does
-/// ([`hyperpose_model::predict::image_features`]).
-pub fn image_features(model: &Model, image: &image::RgbImage, size: usize) -> Result<Tensor> {
-    Ok(hyperpose_model::predict::image_features(model, image, size)?)
 }
 
 /// Writes `bytes` to `path` through a sibling temporary file (fsynced, then renamed).

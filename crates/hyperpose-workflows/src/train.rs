@@ -6,102 +6,80 @@ use std::sync::atomic::Ordering;
 
 use anyhow::{bail, Context};
 use hyperpose_model::checkpoint::RunLock;
-use hyperpose_model::train::{existing_run_file, remove_run, reopen_run, start_run, stop_request, TrainOptions};
-use hyperpose_model::{BackboneKind, DataFormat, HeadConfig, TrainConfig};
+use hyperpose_model::train::{
+    existing_run_file, remove_run, reopen_run, start_run, stop_request, TrainOptions, TrainSummary,
+};
+use hyperpose_model::{DataFormat, TrainConfig};
 
-/// Train a model: `--config FILE --data PATH --out RUN_DIR`, or `--resume RUN_DIR`.
-#[derive(clap::Args, Debug)]
-pub struct Args {
+/// A new run (`config`, flags, `out`) or the continuation of one (`resume`): `hyperpose
+/// train`'s options, every override `None` by default.
+#[derive(Debug, Clone, Default)]
+pub struct TrainRequest {
     /// TOML configuration (see configs/); flags below override it. Default: built-in defaults.
-    #[arg(long)]
     pub config: Option<PathBuf>,
     /// Dataset: a SYMSOL TFDS/raw folder or zip, a Pascal3D+ root, a folder with
     /// annotations.jsonl (your own objects) or a BOP dataset; say which with --data-format.
     /// Default: synthetic SYMSOL rendered on the fly.
-    #[arg(long)]
     pub data: Option<PathBuf>,
     /// What --data holds: symsol, pascal3d, folder or bop. [default: the config's; else folder
     /// when --data holds annotations.jsonl, otherwise symsol]
-    #[arg(long)]
     pub data_format: Option<String>,
     /// Pascal3D+ classes to train on: `all` or names such as `car,chair`. [default: the
     /// config's, else all twelve]
-    #[arg(long)]
     pub classes: Option<String>,
     /// Folder or BOP objects to train on: names (folder) or ids such as `1,5` (BOP).
     /// [default: the config's, else all]
-    #[arg(long)]
     pub objects: Option<String>,
     /// BOP: the split folder to train on (train_pbr, train_real, …). [default: the config's,
     /// else the first of train_pbr, train_real, train, train_primesense]
-    #[arg(long)]
     pub split: Option<String>,
     /// BOP: keep object instances with at least this visible fraction. [default: the
     /// config's, else 0.1]
-    #[arg(long, value_name = "FRACTION")]
     pub min_visib: Option<f64>,
     /// Run folder to create (config, metrics.jsonl, checkpoints).
-    #[arg(long, conflicts_with = "resume")]
     pub out: Option<PathBuf>,
     /// Continue the run in this folder from its last checkpoint (its saved config is used;
     /// --iterations may extend it).
-    #[arg(long)]
     pub resume: Option<PathBuf>,
     /// Training iterations. [default: the config's, else 20000]
-    #[arg(long)]
     pub iterations: Option<u64>,
     /// Images per batch. [default: the config's, else 16]
-    #[arg(long)]
     pub batch_size: Option<usize>,
     /// Square image size in pixels. [default: the config's, else 64]
-    #[arg(long)]
     pub image_size: Option<usize>,
     /// Queries per image. [default: the config's, else 4096]
-    #[arg(long)]
     pub queries: Option<usize>,
     /// Peak learning rate. [default: the config's, else 1e-4]
-    #[arg(long)]
     pub lr: Option<f64>,
     /// Master seed. [default: the config's, else 0]
-    #[arg(long)]
     pub seed: Option<u64>,
     /// Checkpoint every K iterations (0: only at the end). [default: the config's, else 1000]
-    #[arg(long)]
     pub checkpoint_every: Option<u64>,
     /// Backbone: resnet18, resnet34, resnet50 or resnet101. [default: the config's, else resnet18]
-    #[arg(long)]
     pub backbone: Option<String>,
     /// Head: hyper or ipdf (default sizes). [default: the config's, else hyper]
-    #[arg(long)]
     pub head: Option<String>,
     /// Pretrained torchvision/timm ResNet weights (.safetensors) for the backbone.
-    #[arg(long)]
     pub backbone_weights: Option<PathBuf>,
     /// Turn each training image about the camera axis and its label with it: none,
     /// quarter-turns (0°, 90°, 180° or 270°: pixels move, none is resampled), uniform (any
     /// angle, bilinear) or uniform:D (at most D degrees either way). SYMSOL data only.
     /// [default: the config's, else none]
-    #[arg(long, value_name = "MODE")]
     pub in_plane_rotation: Option<String>,
     /// Mirror half of the training images and their labels, before any turn: none, light
     /// (across the built-in renderer's light direction on screen: an exact render of the
     /// mirrored label, shading included) or line:D (across the line at D degrees from the
     /// image's x axis). SYMSOL data only. [default: the config's, else none]
-    #[arg(long, value_name = "MODE")]
     pub mirror: Option<String>,
     /// Device: cpu or cuda (needs a build with `--features cuda`). [default: the config's, else cpu]
-    #[arg(long)]
     pub device: Option<String>,
     /// No progress bar or progress lines.
-    #[arg(long)]
     pub quiet: bool,
     /// Replace a run that --out already holds (its config, metrics and checkpoint are deleted).
-    #[arg(long, conflicts_with = "resume")]
     pub force: bool,
     /// Time the parts of every iteration (data wait, queries, forward, backward, gradient
     /// norm, Adam, checkpoints, and the fused ops inside them) and print one JSON line per
     /// region at the end: `{"region", "seconds", "calls", "seconds_per_step", "share"}`.
-    #[arg(long)]
     pub profile: bool,
 }
 
@@ -124,8 +102,9 @@ pub fn profile_lines(steps: u64, seconds: f64) -> Vec<serde_json::Value> {
 }
 
 /// SIGINT and SIGTERM ask training to stop after the current iteration (with a checkpoint);
-/// a second one exits at once, as an impatient user expects.
-fn stop_on_signals() -> anyhow::Result<()> {
+/// a second one exits at once, as an impatient user expects. For programs that own their
+/// process, as the `hyperpose` command does.
+pub fn stop_on_signals() -> anyhow::Result<()> {
     use signal_hook::consts::{SIGINT, SIGTERM};
     let seen = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let stop = stop_request();
@@ -138,7 +117,7 @@ fn stop_on_signals() -> anyhow::Result<()> {
     Ok(())
 }
 
-fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
+fn apply_flags(cfg: &mut TrainConfig, a: &TrainRequest) -> anyhow::Result<()> {
     if let Some(v) = a.iterations {
         cfg.iterations = v;
     }
@@ -161,15 +140,10 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
         cfg.checkpoint_every = v;
     }
     if let Some(b) = &a.backbone {
-        cfg.model.backbone = BackboneKind::parse(b)
-            .with_context(|| format!("--backbone {b}: expected resnet18, resnet34, resnet50 or resnet101"))?;
+        cfg.model.backbone = crate::common::backbone_by_name(b)?;
     }
     if let Some(h) = &a.head {
-        cfg.model.head = match h.as_str() {
-            "hyper" => HeadConfig::Hyper { hidden: 256 },
-            "ipdf" => HeadConfig::Ipdf { width: 256, layers: 4 },
-            other => bail!("--head {other}: expected hyper or ipdf"),
-        };
+        cfg.model.head = crate::common::head_by_name(h)?;
     }
     if let Some(w) = &a.backbone_weights {
         cfg.backbone_weights = Some(w.clone());
@@ -217,8 +191,23 @@ fn apply_flags(cfg: &mut TrainConfig, a: &Args) -> anyhow::Result<()> {
     Ok(())
 }
 
-/// Runs the command.
-pub fn run(args: Args) -> anyhow::Result<()> {
+/// How a [`train`] call ended.
+#[derive(Debug)]
+pub struct TrainOutcome {
+    /// Steps, losses and time.
+    pub summary: TrainSummary,
+    /// The run folder.
+    pub dir: PathBuf,
+    /// With `profile`: one JSON object per timed region, largest first.
+    pub profile: Vec<serde_json::Value>,
+    /// The signal that stopped the run early (after a checkpoint), if one did.
+    pub interrupted_by: Option<i32>,
+}
+
+/// Starts or resumes a run as `hyperpose train` does: checks everything before the folder is
+/// touched, holds the run's lock, records the invocation in `run.json`, trains with
+/// checkpoints.
+pub fn train(args: &TrainRequest) -> anyhow::Result<TrainOutcome> {
     hyperpose_model::alloc::tune_allocator();
     let opts = TrainOptions { progress: !args.quiet, stop_after: None };
     hyperpose_model::ops::profile::enable(args.profile);
@@ -244,7 +233,6 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let cfg_path = dir.join(hyperpose_model::checkpoint::CONFIG_FILE);
             hyperpose_model::checkpoint::atomic_write(&cfg_path, state.config.to_toml().as_bytes())?;
         }
-        stop_on_signals()?;
         record_invocation(dir)?;
         (trainer.run(dir, &opts)?, dir)
     } else {
@@ -253,7 +241,7 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             Some(p) => TrainConfig::from_file(p)?,
             None => TrainConfig::default(),
         };
-        apply_flags(&mut cfg, &args)?;
+        apply_flags(&mut cfg, args)?;
         cfg.validate(std::path::Path::new("<command-line flags>"))?;
         let lock = RunLock::acquire(out)?;
         read_run_info(out)?;
@@ -269,29 +257,12 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             None => {}
         }
         let mut trainer = start_run(cfg, &lock)?;
-        stop_on_signals()?;
         record_invocation(out)?;
         (trainer.run(out, &opts)?, out)
     };
-    if args.profile {
-        for line in profile_lines(summary.losses.len() as u64, summary.seconds) {
-            eprintln!("{line}");
-        }
-    }
-    if summary.interrupted {
-        let sig = stop_request().load(Ordering::SeqCst) as i32;
-        eprintln!(
-            "interrupted: stopped at step {} with a checkpoint in {}; continue with `hyperpose train --resume {}`",
-            summary.step,
-            dir.display(),
-            dir.display()
-        );
-        // The shell's convention for "ended by signal N", so scripts see an unfinished run.
-        std::process::exit(128 + sig);
-    }
-    let last = summary.losses.last().copied().unwrap_or(f64::NAN);
-    eprintln!("done: {} iterations, last loss {last:.4}, {:.1} s", summary.step, summary.seconds);
-    Ok(())
+    let profile = if args.profile { profile_lines(summary.losses.len() as u64, summary.seconds) } else { Vec::new() };
+    let interrupted_by = summary.interrupted.then(|| stop_request().load(Ordering::SeqCst) as i32);
+    Ok(TrainOutcome { summary, dir: dir.to_path_buf(), profile, interrupted_by })
 }
 
 /// Name of the file that makes a run folder self-describing: which HyperPose, which

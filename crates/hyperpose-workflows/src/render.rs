@@ -8,52 +8,58 @@ use anyhow::{Context, Result};
 use hyperpose_data::{render, symsol};
 
 /// How `render` writes its examples.
-#[derive(Clone, Copy, Debug, PartialEq, Eq, clap::ValueEnum)]
+#[derive(Clone, Copy, Debug, PartialEq, Eq, Default)]
+#[cfg_attr(feature = "clap", derive(clap::ValueEnum))]
 pub enum RenderFormat {
     /// The TFDS layout (`OUT/symmetric_solids/1.0.0/`).
+    #[default]
     Tfds,
     /// HyperPose's folder format (`OUT/annotations.jsonl`, `OUT/objects.json`, `OUT/images/`).
     Folder,
 }
 
-/// Render SYMSOL solids from uniformly random rotations and write them in the layout
-/// `tfds build symmetric_solids` produces (`OUT/symmetric_solids/1.0.0/`: TFRecord shards,
-/// dataset_info.json, features.json, label_shape.labels.txt), or with `--format folder` as a
-/// folder dataset (PNG images, annotations.jsonl, objects.json with each solid's symmetry).
-/// TensorFlow Datasets opens the first with `tfds.builder_from_directory`; every HyperPose
-/// command reads both like real data, and the same seed gives the same examples in the same order.
-#[derive(clap::Args, Debug)]
-pub struct Args {
-    /// Output layout: tfds or folder.
-    #[arg(long, value_enum, default_value_t = RenderFormat::Tfds)]
+/// What `hyperpose render` writes ([`RenderRequest::new`] gives its defaults).
+#[derive(Debug, Clone)]
+pub struct RenderRequest {
+    /// The layout.
     pub format: RenderFormat,
-    /// Shapes: `symsol1` (tet, cube, icosa, cone, cyl), `symsol2` (tetX, cylO, sphereX), `all`,
-    /// or a comma-separated list of names such as `cube,cone`.
-    #[arg(long, default_value = "all")]
+    /// Shapes: `symsol1`, `symsol2`, `all` or names such as `cube,cone`.
     pub shapes: String,
-    /// Training examples per shape (SYMSOL has 45 000).
-    #[arg(long, default_value_t = 45_000)]
+    /// Training examples per shape.
     pub train: usize,
-    /// Test examples per shape (SYMSOL has 5 000).
-    #[arg(long, default_value_t = 5_000)]
+    /// Test examples per shape.
     pub test: usize,
-    /// Image side in pixels (SYMSOL: 224).
-    #[arg(long, default_value_t = 224)]
+    /// Image side in pixels.
     pub size: u32,
-    /// Seed: example i of a shape is a pure function of (shape, seed, i).
-    #[arg(long, default_value_t = 0)]
+    /// Example i of a shape is a pure function of (shape, seed, i).
     pub seed: u64,
-    /// Output data dir; `symmetric_solids/1.0.0` is created inside it and must not exist yet
-    /// (tfds), or the dataset folder itself, which must not exist yet (folder).
-    #[arg(long)]
+    /// The data dir (tfds: `symmetric_solids/1.0.0` is made inside it) or the dataset folder
+    /// (folder); it must not exist yet.
     pub out: PathBuf,
-    /// Print nothing but errors (no progress bar).
-    #[arg(long, short)]
-    pub quiet: bool,
+    /// Progress bar and per-split lines on stderr.
+    pub progress: bool,
 }
 
-/// Renders on all cores and writes the folder atomically (built beside, then renamed).
-pub fn run(args: Args) -> Result<()> {
+impl RenderRequest {
+    /// SYMSOL's own sizes (45 000 training and 5 000 test examples per shape, 224²), all
+    /// eight shapes, seed 0, TFDS layout.
+    pub fn new(out: impl Into<PathBuf>) -> RenderRequest {
+        RenderRequest {
+            format: RenderFormat::Tfds,
+            shapes: "all".into(),
+            train: 45_000,
+            test: 5_000,
+            size: 224,
+            seed: 0,
+            out: out.into(),
+            progress: false,
+        }
+    }
+}
+
+/// Renders on all cores and writes the folder atomically (built beside, then renamed), in
+/// the layout `tfds build symmetric_solids` produces or as a folder dataset.
+pub fn render(args: &RenderRequest) -> Result<()> {
     let shapes = symsol::parse_shapes(&args.shapes)?;
     let spec = symsol::WriteSpec {
         shapes,
@@ -61,13 +67,13 @@ pub fn run(args: Args) -> Result<()> {
         test_per_shape: args.test,
         size: args.size,
         seed: args.seed,
-        progress: !args.quiet,
+        progress: args.progress,
     };
     let start = Instant::now();
     if args.format == RenderFormat::Folder {
         let summary = hyperpose_data::folder::write_folder(&args.out, &spec, render::synthetic_example)
             .with_context(|| format!("writing the folder dataset {}", args.out.display()))?;
-        if !args.quiet {
+        if args.progress {
             for (name, n, bytes) in &summary.splits {
                 eprintln!("{name}: {n} examples, {:.1} MB of PNG", *bytes as f64 / 1e6);
             }
@@ -77,7 +83,7 @@ pub fn run(args: Args) -> Result<()> {
     }
     let summary = symsol::write_tfds(&args.out, &spec, render::synthetic_example)
         .with_context(|| format!("writing the TFDS folder under {}", args.out.display()))?;
-    if !args.quiet {
+    if args.progress {
         for (name, lengths, bytes) in &summary.splits {
             let n: u64 = lengths.iter().sum();
             eprintln!("{name}: {n} examples in {} shards, {:.1} MB", lengths.len(), *bytes as f64 / 1e6);

@@ -1,10 +1,6 @@
-//! `hyperpose bench`: timings of a training step and of a grid density, as one JSON line;
-//! `bench quality` runs the SYMSOL-lite benchmark ([`crate::quality`]).
+//! `hyperpose bench`.
 
-use hyperpose_model::bench::{
-    density, median, parity, predictor_density, train_step_kernels, train_step_profile, TrainStepBench,
-};
-use hyperpose_model::{BackboneKind, HeadConfig, Kernels};
+use hyperpose_workflows::bench::{density_line, parity_line, train_step_lines, StepSpec};
 
 /// Time a training step or a grid density; prints `{"median_s": …, …}`.
 #[derive(clap::Args, Debug)]
@@ -110,33 +106,13 @@ pub enum What {
     },
     /// The SYMSOL-lite benchmark (docs/results.md): HyperPosePDF against IPDF at an equal
     /// wall-clock budget; JSON, a Markdown table and side-by-side plots.
-    Quality(crate::quality::Args),
+    Quality(super::quality::Args),
 }
 
-fn parse_backbone(name: &str) -> anyhow::Result<BackboneKind> {
-    BackboneKind::parse(name).ok_or_else(|| anyhow::anyhow!("--backbone {name}: expected resnet18/34/50/101"))
-}
-
-fn parse_head(name: &str) -> anyhow::Result<HeadConfig> {
-    Ok(match name {
-        "hyper" => HeadConfig::Hyper { hidden: 256 },
-        "ipdf" => HeadConfig::Ipdf { width: 256, layers: 4 },
-        other => anyhow::bail!("--head {other}: expected hyper or ipdf"),
-    })
-}
-
-fn parse_kernels(name: &str) -> anyhow::Result<Kernels> {
-    Ok(match name {
-        "fused" => Kernels::Fused,
-        "candle" => Kernels::Candle,
-        other => anyhow::bail!("--kernels {other}: expected fused or candle"),
-    })
-}
-
-/// Runs the command.
+/// Runs the benchmark and prints its JSON lines.
 pub fn run(args: Args) -> anyhow::Result<()> {
-    let (times, extra) = match args.what {
-        What::Quality(a) => return crate::quality::run(a),
+    let lines = match args.what {
+        What::Quality(a) => return super::quality::run(a),
         What::Parity {
             backbone,
             backbone_width,
@@ -150,67 +126,19 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             reference_kernels,
             level,
         } => {
-            let b = TrainStepBench {
-                backbone: parse_backbone(&backbone)?,
-                width: backbone_width,
-                size,
-                batch,
-                queries,
-                head: parse_head(&head)?,
-                runs: 1,
-                device: device.clone(),
-            };
-            crate::common::check_grid_level(level)?;
-            let p = parity(
-                &b,
-                (&reference_device, parse_kernels(&reference_kernels)?),
-                (&device, parse_kernels(&kernels)?),
-                level,
-            )?;
-            let mut v = serde_json::to_value(&p)?;
-            v["bench"] = "parity".into();
-            v["backbone"] = backbone.into();
-            v["size"] = size.into();
-            v["batch"] = batch.into();
-            v["queries"] = queries.into();
-            v["head"] = head.into();
-            println!("{v}");
-            return Ok(());
+            let spec = StepSpec { backbone, backbone_width, size, batch, queries, head, device };
+            vec![parity_line(&spec, &kernels, (&reference_device, &reference_kernels), level)?]
         }
         What::TrainStep { backbone, backbone_width, size, batch, queries, head, runs, device, kernels, profile } => {
-            let backbone = parse_backbone(&backbone)?;
-            let head_cfg = parse_head(&head)?;
-            let kernels_cfg = parse_kernels(&kernels)?;
-            let b =
-                TrainStepBench { backbone, width: backbone_width, size, batch, queries, head: head_cfg, runs, device };
-            let t = if profile {
-                let (t, lines) = train_step_profile(&b, kernels_cfg)?;
-                for l in lines {
-                    println!("{}", serde_json::to_string(&l)?);
-                }
-                t
-            } else {
-                train_step_kernels(&b, kernels_cfg)?
-            };
-            (
-                t,
-                serde_json::json!({"bench": "train-step", "backbone": format!("{backbone:?}").to_lowercase(), "backbone_width": backbone_width, "size": size, "batch": batch, "queries": queries, "head": head, "kernels": kernels, "profile": profile}),
-            )
+            let spec = StepSpec { backbone, backbone_width, size, batch, queries, head, device };
+            train_step_lines(&spec, runs, &kernels, profile)?
         }
         What::Density { level, runs, device, checkpoint } => {
-            let dev = hyperpose_model::train::device_for(&device)?;
-            match checkpoint {
-                None => (density(level, runs, &dev)?, serde_json::json!({"bench": "density", "level": level})),
-                Some(run) => (
-                    predictor_density(&run, level, runs, &dev)?,
-                    serde_json::json!({"bench": "density", "level": level, "checkpoint": run.display().to_string()}),
-                ),
-            }
+            vec![density_line(level, runs, &device, checkpoint.as_deref())?]
         }
     };
-    let mut out = extra;
-    out["median_s"] = serde_json::json!(median(&times));
-    out["runs_s"] = serde_json::json!(times);
-    println!("{out}");
+    for line in lines {
+        println!("{line}");
+    }
     Ok(())
 }

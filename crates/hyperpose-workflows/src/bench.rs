@@ -1,0 +1,127 @@
+//! `hyperpose bench`: timings of a training step and of a grid density, and the parity of
+//! two devices or kernel sets, each as JSON lines; `bench quality` runs the SYMSOL-lite
+//! benchmark ([`crate::quality`]).
+
+use anyhow::Result;
+use hyperpose_model::bench::{
+    density, median, parity, predictor_density, train_step_kernels, train_step_profile, TrainStepBench,
+};
+use hyperpose_model::Kernels;
+use serde_json::{json, Value};
+use std::path::Path;
+
+use crate::common::{backbone_by_name, check_grid_level, head_by_name};
+
+/// The model and batch of a timed training step, by name as the flags give them.
+#[derive(Debug, Clone)]
+pub struct StepSpec {
+    /// resnet18, resnet34, resnet50 or resnet101.
+    pub backbone: String,
+    /// Channels of the backbone's first stage (64: torchvision's ResNet).
+    pub backbone_width: usize,
+    /// Image side in pixels.
+    pub size: usize,
+    /// Images per batch.
+    pub batch: usize,
+    /// Queries per image.
+    pub queries: usize,
+    /// `hyper` or `ipdf`.
+    pub head: String,
+    /// `cpu` or `cuda`.
+    pub device: String,
+}
+
+impl StepSpec {
+    fn bench(&self, runs: usize) -> Result<TrainStepBench> {
+        Ok(TrainStepBench {
+            backbone: backbone_by_name(&self.backbone)?,
+            width: self.backbone_width,
+            size: self.size,
+            batch: self.batch,
+            queries: self.queries,
+            head: head_by_name(&self.head)?,
+            runs,
+            device: self.device.clone(),
+        })
+    }
+
+    fn describe(&self, bench: &str) -> Value {
+        let backbone = backbone_by_name(&self.backbone).map_or(self.backbone.clone(), |b| format!("{b:?}"));
+        json!({
+            "bench": bench,
+            "backbone": backbone.to_lowercase(),
+            "backbone_width": self.backbone_width,
+            "size": self.size,
+            "batch": self.batch,
+            "queries": self.queries,
+            "head": self.head,
+        })
+    }
+}
+
+/// Layer implementations by name: `fused` (HyperPose's CPU kernels) or `candle`.
+pub fn kernels_by_name(name: &str) -> Result<Kernels> {
+    Ok(match name {
+        "fused" => Kernels::Fused,
+        "candle" => Kernels::Candle,
+        other => anyhow::bail!("--kernels {other}: expected fused or candle"),
+    })
+}
+
+/// The spec's line with the timings (`median_s`, `runs_s`) added.
+fn with_times(mut line: Value, times: &[f64]) -> Value {
+    line["median_s"] = json!(median(times));
+    line["runs_s"] = json!(times);
+    line
+}
+
+/// `runs` training steps after a warm-up: with `profile`, one line per profiled region first;
+/// last the timing line `{"bench": "train-step", …, "median_s", "runs_s"}`.
+pub fn train_step_lines(spec: &StepSpec, runs: usize, kernels: &str, profile: bool) -> Result<Vec<Value>> {
+    let b = spec.bench(runs)?;
+    let k = kernels_by_name(kernels)?;
+    let mut lines = Vec::new();
+    let times = if profile {
+        let (t, regions) = train_step_profile(&b, k)?;
+        for r in regions {
+            lines.push(serde_json::to_value(&r)?);
+        }
+        t
+    } else {
+        train_step_kernels(&b, k)?
+    };
+    let mut line = spec.describe("train-step");
+    line["kernels"] = json!(kernels);
+    line["profile"] = json!(profile);
+    lines.push(with_times(line, &times));
+    Ok(lines)
+}
+
+/// One training step and one level-`level` density on the spec's device with `kernels`,
+/// against `reference` (device and kernels) from the same weights: loss, gradients and
+/// density compared.
+pub fn parity_line(spec: &StepSpec, kernels: &str, reference: (&str, &str), level: u32) -> Result<Value> {
+    check_grid_level(level)?;
+    let b = spec.bench(1)?;
+    let p = parity(&b, (reference.0, kernels_by_name(reference.1)?), (&spec.device, kernels_by_name(kernels)?), level)?;
+    let mut line = serde_json::to_value(&p)?;
+    for (k, v) in spec.describe("parity").as_object().into_iter().flatten() {
+        if k != "backbone_width" {
+            line[k] = v.clone();
+        }
+    }
+    Ok(line)
+}
+
+/// The log density of one image over the level-`level` grid, `runs` times: of the default
+/// model, or of a trained run through [`hyperpose_model::predict::Predictor`].
+pub fn density_line(level: u32, runs: usize, device: &str, checkpoint: Option<&Path>) -> Result<Value> {
+    let dev = hyperpose_model::train::device_for(device)?;
+    Ok(match checkpoint {
+        None => with_times(json!({"bench": "density", "level": level}), &density(level, runs, &dev)?),
+        Some(run) => with_times(
+            json!({"bench": "density", "level": level, "checkpoint": run.display().to_string()}),
+            &predictor_density(run, level, runs, &dev)?,
+        ),
+    })
+}
