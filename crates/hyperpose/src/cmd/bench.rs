@@ -10,30 +10,45 @@ pub struct Args {
     pub what: What,
 }
 
+/// The model of a timed step.
+#[derive(clap::Args, Debug)]
+pub struct ModelFlags {
+    /// Backbone (resnet18, resnet34, resnet50, resnet101).
+    #[arg(long, default_value = "resnet18")]
+    backbone: String,
+    /// Channels of the backbone's first stage (64 is torchvision's ResNet; the model config's
+    /// `backbone_width`).
+    #[arg(long, default_value_t = hyperpose_model::resnet::TORCHVISION_WIDTH)]
+    backbone_width: usize,
+    /// Image side in pixels.
+    #[arg(long, default_value_t = 64)]
+    size: usize,
+    /// Head: hyper or ipdf.
+    #[arg(long, default_value = "hyper")]
+    head: String,
+}
+
+impl ModelFlags {
+    fn spec(self, batch: usize, queries: usize, device: String) -> StepSpec {
+        let ModelFlags { backbone, backbone_width, size, head } = self;
+        StepSpec { backbone, backbone_width, size, batch, queries, head, device }
+    }
+}
+
 /// The benchmarks.
 #[derive(clap::Subcommand, Debug)]
 pub enum What {
     /// One training step (forward, backward, Adam) on random images.
     TrainStep {
-        /// Backbone (resnet18, resnet34, resnet50, resnet101).
-        #[arg(long, default_value = "resnet18")]
-        backbone: String,
-        /// Channels of the backbone's first stage (64 is torchvision's ResNet; the model
-        /// config's `backbone_width`).
-        #[arg(long, default_value_t = hyperpose_model::resnet::TORCHVISION_WIDTH)]
-        backbone_width: usize,
-        /// Image side in pixels.
-        #[arg(long, default_value_t = 64)]
-        size: usize,
+        /// The model.
+        #[command(flatten)]
+        model: ModelFlags,
         /// Batch size.
         #[arg(long, default_value_t = 16)]
         batch: usize,
         /// Queries per image.
         #[arg(long, default_value_t = 4096)]
         queries: usize,
-        /// Head: hyper or ipdf.
-        #[arg(long, default_value = "hyper")]
-        head: String,
         /// Timed steps (after one warm-up step).
         #[arg(long, default_value_t = 5)]
         runs: usize,
@@ -70,24 +85,15 @@ pub enum What {
     /// `density_max_abs_diff`). `--device cuda` checks the GPU against the CPU; on a CPU-only
     /// build, `--device cpu --kernels candle` checks the fused CPU kernels.
     Parity {
-        /// Backbone (resnet18, resnet34, resnet50, resnet101).
-        #[arg(long, default_value = "resnet18")]
-        backbone: String,
-        /// Channels of the backbone's first stage.
-        #[arg(long, default_value_t = hyperpose_model::resnet::TORCHVISION_WIDTH)]
-        backbone_width: usize,
-        /// Image side in pixels.
-        #[arg(long, default_value_t = 64)]
-        size: usize,
+        /// The model.
+        #[command(flatten)]
+        model: ModelFlags,
         /// Batch size.
         #[arg(long, default_value_t = 8)]
         batch: usize,
         /// Queries per image.
         #[arg(long, default_value_t = 1024)]
         queries: usize,
-        /// Head: hyper or ipdf.
-        #[arg(long, default_value = "hyper")]
-        head: String,
         /// The device compared with the reference: cpu or cuda.
         #[arg(long, default_value = "cuda")]
         device: String,
@@ -113,25 +119,12 @@ pub enum What {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let lines = match args.what {
         What::Quality(a) => return super::quality::run(a),
-        What::Parity {
-            backbone,
-            backbone_width,
-            size,
-            batch,
-            queries,
-            head,
-            device,
-            kernels,
-            reference_device,
-            reference_kernels,
-            level,
-        } => {
-            let spec = StepSpec { backbone, backbone_width, size, batch, queries, head, device };
+        What::Parity { model, batch, queries, device, kernels, reference_device, reference_kernels, level } => {
+            let spec = model.spec(batch, queries, device);
             vec![parity_line(&spec, &kernels, (&reference_device, &reference_kernels), level)?]
         }
-        What::TrainStep { backbone, backbone_width, size, batch, queries, head, runs, device, kernels, profile } => {
-            let spec = StepSpec { backbone, backbone_width, size, batch, queries, head, device };
-            train_step_lines(&spec, runs, &kernels, profile)?
+        What::TrainStep { model, batch, queries, runs, device, kernels, profile } => {
+            train_step_lines(&model.spec(batch, queries, device), runs, &kernels, profile)?
         }
         What::Density { level, runs, device, checkpoint } => {
             vec![density_line(level, runs, &device, checkpoint.as_deref())?]
