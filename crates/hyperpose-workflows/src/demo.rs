@@ -1,5 +1,5 @@
 //! `hyperpose demo`: the first run on a fresh machine. Renders a held-out SYMSOL I
-//! test set, trains the default CPU configuration for a time budget on synthetic
+//! test set, trains the tuned CPU recipe (`configs/symsol1-lite-cpu.toml`) for a time budget on synthetic
 //! renders, evaluates log likelihood and spread per shape, draws distribution plots
 //! and training curves, and writes a Markdown report — all into one folder.
 
@@ -30,6 +30,10 @@ pub struct DemoConfig {
     pub iterations: Option<u64>,
     /// Output folder.
     pub out: PathBuf,
+    /// A training configuration (TOML) instead of the tuned CPU recipe
+    /// (`configs/symsol1-lite-cpu.toml`, built in); its shapes, data and schedule length are
+    /// the demo's.
+    pub config: Option<PathBuf>,
     /// Held-out test renders per shape (from a seed the training never uses).
     pub test_per_shape: usize,
     /// Grid level of the evaluation (4: 294 912 rotations; 5 is the papers' 2.36 M grid).
@@ -52,6 +56,7 @@ impl DemoConfig {
             minutes: 10.0,
             iterations: None,
             out: out.into(),
+            config: None,
             test_per_shape: 20,
             grid_level: 4,
             image_size: 64,
@@ -75,6 +80,34 @@ pub struct DemoOutcome {
     pub data: PathBuf,
     /// The evaluation's mean row (`log_likelihood`, `spread_deg`, …).
     pub mean: Option<serde_json::Value>,
+}
+
+/// The tuned CPU recipe of the SYMSOL I-lite benchmark, built in so that the demo shows the
+/// best the budget allows on any machine and from any working directory.
+pub const TUNED_CONFIG: &str = include_str!("../../../configs/symsol1-lite-cpu.toml");
+
+/// Where [`TUNED_CONFIG`] lives in the repository, for messages and the report.
+pub const TUNED_CONFIG_PATH: &str = "configs/symsol1-lite-cpu.toml";
+
+/// What a 30-minute `bench quality` run of the tuned recipe reaches (level-4 average log
+/// likelihood on the benchmark's 50 test renders per shape, seeds 0, 1 and 2:
+/// docs/results/exp-ftz-30min-s{0,1,2}.json, docs/results.md).
+const TUNED_30_MIN: &str = "4.35, 4.42 and 4.34 on seeds 0, 1 and 2";
+
+/// The demo's training configuration: the tuned recipe or `path`, for SYMSOL I rendered on
+/// the fly at `size`² from `seed`.
+fn demo_config(path: Option<&Path>, size: usize, seed: u64) -> Result<TrainConfig> {
+    let mut cfg = match path {
+        Some(p) => TrainConfig::from_file(p).with_context(|| format!("reading --config {}", p.display()))?,
+        None => TrainConfig::from_toml(TUNED_CONFIG, Path::new(TUNED_CONFIG_PATH))?,
+    };
+    cfg.image_size = size;
+    cfg.seed = seed;
+    cfg.data = None;
+    cfg.data_format = hyperpose_model::DataFormat::Symsol;
+    cfg.shapes = Shape::SYMSOL1.iter().map(|s| s.name().to_string()).collect();
+    cfg.validate(path.unwrap_or(Path::new(TUNED_CONFIG_PATH)))?;
+    Ok(cfg)
 }
 
 /// The test renders' seed: far from any training seed, so no test image is trained on.
@@ -112,7 +145,8 @@ pub fn run_demo(args: &DemoConfig) -> Result<DemoOutcome> {
     .context("rendering the demo's test set")?;
 
     // 2. Plan the run to fit the budget, then train.
-    let mut cfg = TrainConfig { image_size: args.image_size, seed: args.seed, ..TrainConfig::default() };
+    let mut cfg = demo_config(args.config.as_deref(), args.image_size, args.seed)?;
+    let config_name = args.config.as_ref().map_or(TUNED_CONFIG_PATH.to_string(), |p| p.display().to_string());
     let (iterations, planned_step) = match args.iterations {
         Some(n) if n > 0 => (n, None),
         Some(_) => bail!("--iterations must be at least 1"),
@@ -129,13 +163,15 @@ pub fn run_demo(args: &DemoConfig) -> Result<DemoOutcome> {
     // checkpoints, where the budget is checked anyway (each chunk ends with one).
     cfg.eval_every = cfg.checkpoint_every;
     say(format!(
-        "[2/5] training {iterations} iterations{} (ResNet-18, {}², batch {}, {} queries, HyperPosePDF head)",
+        "[2/5] training {iterations} iterations{} ({config_name}: {}, {}², batch {}, {} queries, {:?})",
         planned_step
             .map(|s| format!(" at {s:.2} s/step ≈ {:.1} min", s * iterations as f64 / 60.0))
             .unwrap_or_default(),
+        backbone_name(&cfg),
         cfg.image_size,
         cfg.batch_size,
-        cfg.queries
+        cfg.queries,
+        cfg.model.head
     ));
     crate::train::record_invocation(&args.out)?;
     // A planned run also stops at the budget if the machine is slower than the probe said.
@@ -182,6 +218,8 @@ pub fn run_demo(args: &DemoConfig) -> Result<DemoOutcome> {
         train_seconds: summary.seconds,
         final_loss,
         cfg: &cfg,
+        config: &config_name,
+        tuned: args.config.is_none(),
         grid_level: args.grid_level,
         test_per_shape: args.test_per_shape,
         metrics: &metrics,
@@ -256,10 +294,24 @@ struct ReportInputs<'a> {
     train_seconds: f64,
     final_loss: f64,
     cfg: &'a TrainConfig,
+    /// The configuration's name.
+    config: &'a str,
+    /// It is the built-in tuned recipe.
+    tuned: bool,
     grid_level: u32,
     test_per_shape: usize,
     metrics: &'a serde_json::Value,
     plots: &'a [PlotFile],
+}
+
+/// "ResNet-18" or "ResNet-18 at width 32".
+fn backbone_name(cfg: &TrainConfig) -> String {
+    let depth = format!("{:?}", cfg.model.backbone).to_lowercase().replace("resnet", "ResNet-");
+    if cfg.model.backbone_width == hyperpose_model::resnet::TORCHVISION_WIDTH {
+        depth
+    } else {
+        format!("{depth} at width {}", cfg.model.backbone_width)
+    }
 }
 
 /// The Markdown report; every path is relative to the report, so the folder can move.
@@ -268,8 +320,15 @@ fn report_markdown(r: &ReportInputs) -> String {
     let _ = writeln!(s, "# HyperPose demo\n");
     let _ = writeln!(
         s,
-        "HyperPosePDF head on ResNet-18 from scratch, trained {} iterations ({:.1} min, {:.2} s/step) on synthetic \
-         SYMSOL I renders at {}×{}, batch {}, {} queries; final training loss {:.3} (uniform: ln {} = {:.2}).\n",
+        "{} on {} from scratch ([config.toml](config.toml), from `{}`), trained {} iterations ({:.1} min, {:.2} \
+         s/step) on synthetic SYMSOL I renders at {}×{}, batch {}, {} queries; final training loss {:.3} (uniform: \
+         ln {} = {:.2}).\n",
+        match r.cfg.model.head {
+            hyperpose_model::HeadConfig::Hyper { .. } => "HyperPosePDF head",
+            _ => "Implicit-PDF head",
+        },
+        backbone_name(r.cfg),
+        r.config,
         r.iterations,
         r.train_seconds / 60.0,
         r.train_seconds / r.iterations.max(1) as f64,
@@ -313,6 +372,14 @@ fn report_markdown(r: &ReportInputs) -> String {
     }
     if let Some(m) = r.metrics.get("mean") {
         row(&mut s, "**mean**", m);
+    }
+    if r.tuned {
+        let _ = writeln!(
+            s,
+            "\nThis is the tuned CPU recipe of the SYMSOL I-lite benchmark; 30 minutes of it on 4000 pre-rendered \
+             images per shape (`hyperpose bench quality --heads hyper --config {TUNED_CONFIG_PATH} --minutes 30`) \
+             reach an average of {TUNED_30_MIN} (docs/results.md)."
+        );
     }
     let _ = writeln!(
         s,

@@ -20,6 +20,10 @@ pub struct Args {
     /// Output folder.
     #[arg(long, default_value = "runs/demo")]
     pub out: PathBuf,
+    /// A training configuration (TOML) to use instead of the tuned CPU recipe
+    /// (configs/symsol1-lite-cpu.toml, built in); shapes, data and schedule stay the demo's.
+    #[arg(long)]
+    pub config: Option<PathBuf>,
     /// Held-out test renders per shape (from a seed the training never uses).
     #[arg(long, default_value_t = 20)]
     pub test_per_shape: usize,
@@ -46,6 +50,7 @@ pub fn run(a: Args) -> anyhow::Result<()> {
         minutes: a.minutes,
         iterations: a.iterations,
         out: a.out,
+        config: a.config,
         test_per_shape: a.test_per_shape,
         grid_level: a.grid_level,
         image_size: a.image_size,
