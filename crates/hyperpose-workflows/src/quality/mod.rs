@@ -176,6 +176,12 @@ pub struct QualityRequest {
     pub train_seed: u64,
     /// Seed of the test renders (must differ from --train-seed).
     pub test_seed: u64,
+    /// Evaluate on a validation split instead of the test split: as many renders per shape
+    /// as the test split, from `validation_seed`, cached in a folder of their own. Choose
+    /// settings with it; report the test split once per final configuration.
+    pub validation: bool,
+    /// Seed of the validation renders (must differ from the training and test seeds).
+    pub validation_seed: u64,
     /// Seed of the training runs (initialisation, data order, queries).
     pub seed: u64,
     /// Image side in pixels (renders and training); default 64, or the --config's.
@@ -214,6 +220,8 @@ impl Default for QualityRequest {
             test_per_shape: 50,
             train_seed: 0,
             test_seed: 1,
+            validation: false,
+            validation_seed: 2,
             seed: 0,
             image_size: None,
             grid_level: 5,
@@ -270,6 +278,12 @@ pub struct QualityConfig {
     pub plot_level: u32,
     /// Where the renders are cached.
     pub data_dir: PathBuf,
+    /// The split evaluated: the test split, or a validation split rendered from its own
+    /// seed.
+    pub eval_split: EvalSplit,
+    /// The folder holding the evaluated split: `data_dir` for the test split, a cache of its
+    /// own for the validation split.
+    pub eval_dir: PathBuf,
     /// Training steps the planner times before each run.
     pub probe_steps: usize,
     /// The output folder.
@@ -278,6 +292,28 @@ pub struct QualityConfig {
     pub force: bool,
     /// No progress messages.
     pub quiet: bool,
+}
+
+/// Which renders a benchmark is scored on.
+#[derive(Clone, Copy, Debug, PartialEq, Eq)]
+pub enum EvalSplit {
+    /// The test split (`test_seed`): report each final configuration on it once.
+    Test,
+    /// A validation split from its own seed: choose settings on it.
+    Validation {
+        /// Seed of the validation renders.
+        seed: u64,
+    },
+}
+
+impl EvalSplit {
+    /// `test` or `validation`.
+    pub fn name(self) -> &'static str {
+        match self {
+            EvalSplit::Test => "test",
+            EvalSplit::Validation { .. } => "validation",
+        }
+    }
 }
 
 /// What [`run_benchmark`] wrote.
@@ -319,6 +355,13 @@ fn protocol(args: &QualityRequest) -> Result<QualityConfig> {
     }
     if args.train_seed == args.test_seed {
         bail!("--test-seed must differ from --train-seed (both are {}): test images must be unseen", args.test_seed);
+    }
+    if args.validation && [args.train_seed, args.test_seed].contains(&args.validation_seed) {
+        bail!(
+            "--validation-seed must differ from --train-seed and --test-seed (it is {}): validation images \
+             must be neither trained on nor the test images",
+            args.validation_seed
+        );
     }
     check_grid_level(args.grid_level)?;
     if args.heads.is_empty() {
@@ -371,6 +414,25 @@ fn protocol(args: &QualityRequest) -> Result<QualityConfig> {
             args.test_seed
         )),
     };
+    let (eval_split, eval_dir) = if args.validation {
+        let dir = match &args.data_dir {
+            Some(d) => {
+                let name = d.file_name().map_or("data".into(), |n| n.to_string_lossy().into_owned());
+                d.with_file_name(format!("{name}-validation"))
+            }
+            None if args.smoke => args.out.join("data-validation"),
+            None => PathBuf::from("data").join(format!(
+                "{}-lite-{}px-validation{}s{}",
+                args.suite.name(),
+                base.image_size,
+                test_n,
+                args.validation_seed
+            )),
+        };
+        (EvalSplit::Validation { seed: args.validation_seed }, dir)
+    } else {
+        (EvalSplit::Test, data_dir.clone())
+    };
     Ok(QualityConfig {
         suite: args.suite,
         heads,
@@ -396,6 +458,8 @@ fn protocol(args: &QualityRequest) -> Result<QualityConfig> {
         // Plots read well at level 4 (295k points) and cost an eighth of level 5.
         plot_level: level.min(4),
         data_dir,
+        eval_split,
+        eval_dir,
         probe_steps: if args.smoke { 1 } else { 3 },
     })
 }
@@ -515,7 +579,7 @@ fn run_one(
     ));
     let eval_path = dir.join("eval.json");
     let eval = crate::eval::evaluate(&EvalRequest {
-        data: Some(p.data_dir.clone()),
+        data: Some(p.eval_dir.clone()),
         grid_level: p.grid_level,
         shapes: Some(shapes.iter().map(|s| s.name()).collect::<Vec<_>>().join(",")),
         // Exactly the test split; given, it also sizes eval's ETA (its estimate assumes the
@@ -530,7 +594,7 @@ fn run_one(
     .json;
     say(format!("[{label}] drawing distributions"));
     let plots =
-        crate::demo::draw_distributions(&dir, &p.data_dir, p.plot_level, shapes, &out.join("plots").join(head.name()))?;
+        crate::demo::draw_distributions(&dir, &p.eval_dir, p.plot_level, shapes, &out.join("plots").join(head.name()))?;
     Ok(RunResult {
         head,
         shapes: shapes.to_vec(),
@@ -546,7 +610,7 @@ fn run_one(
 /// Runs the benchmark `p` describes: renders (or reuses) the data, trains and evaluates each
 /// head within its budget, and writes the JSON, the Markdown and the figures into `p.out`.
 pub fn run_benchmark(p: &QualityConfig) -> Result<QualityOutcome> {
-    prepare_out(&p.out, p.force, &p.data_dir)?;
+    prepare_out(&p.out, p.force, &[&p.data_dir, &p.eval_dir])?;
     let quiet = p.quiet;
     let say = move |msg: String| {
         if !quiet {
@@ -600,6 +664,11 @@ pub fn run_benchmark(p: &QualityConfig) -> Result<QualityOutcome> {
             "test_per_shape": p.test_per_shape,
             "train_seed": p.train_seed,
             "test_seed": p.test_seed,
+            "eval_split": p.eval_split.name(),
+            "validation_seed": match p.eval_split {
+                EvalSplit::Validation { seed } => Some(seed),
+                EvalSplit::Test => None,
+            },
             "image_size": p.base.image_size,
             "backbone": p.base.model.backbone,
             "batch_size": p.base.batch_size,
@@ -610,6 +679,7 @@ pub fn run_benchmark(p: &QualityConfig) -> Result<QualityOutcome> {
             "likelihood": "exact",
             "budget_minutes": p.budget_seconds / 60.0,
             "data": p.data_dir.display().to_string(),
+            "eval_data": p.eval_dir.display().to_string(),
             "config": p.config_file.as_ref().map(|c| c.display().to_string()),
         }),
     );
@@ -706,6 +776,23 @@ mod tests {
         assert!(e.contains("--test-seed"), "{e}");
         let e = protocol(&QualityRequest { minutes: 0.0, ..args }).unwrap_err().to_string();
         assert!(e.contains("--minutes"), "{e}");
+    }
+
+    #[test]
+    fn a_validation_run_scores_renders_of_its_own_seed() {
+        let p = protocol(&QualityRequest { validation: true, ..default_args() }).unwrap();
+        assert_eq!(p.eval_split, EvalSplit::Validation { seed: 2 });
+        // Its own cache, named by its seed; training still reads the training renders.
+        assert_ne!(p.eval_dir, p.data_dir);
+        assert!(p.eval_dir.to_string_lossy().contains("validation50s2"), "{}", p.eval_dir.display());
+        let test = protocol(&default_args()).unwrap();
+        assert_eq!((test.eval_split, &test.eval_dir), (EvalSplit::Test, &test.data_dir));
+        for seed in [0, 1] {
+            let e = protocol(&QualityRequest { validation: true, validation_seed: seed, ..default_args() })
+                .unwrap_err()
+                .to_string();
+            assert!(e.contains("--validation-seed"), "{e}");
+        }
     }
 
     #[test]

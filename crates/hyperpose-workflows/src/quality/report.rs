@@ -6,7 +6,7 @@ use serde_json::{json, Map, Value};
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 
-use super::{QualityConfig, RunResult, Suite};
+use super::{EvalSplit, QualityConfig, RunResult, Suite};
 
 /// The machine, for the record: CPU model, cores, load average at the start.
 pub(crate) fn machine() -> String {
@@ -180,9 +180,13 @@ pub(crate) fn markdown(p: &QualityConfig, results: &Value, plots: &[(String, Pat
     );
     let _ = writeln!(
         s,
-        "Log likelihood ↑ per shape (spread ↓ in degrees in the mean column), level-{} grid, {} test images per shape; budget {:.1} min per model.\n",
+        "Log likelihood ↑ per shape (spread ↓ in degrees in the mean column), level-{} grid, {} {} images per shape; budget {:.1} min per model.\n",
         p.grid_level,
         p.test_per_shape,
+        match p.eval_split {
+            EvalSplit::Test => format!("test (seed {})", p.test_seed),
+            EvalSplit::Validation { seed } => format!("**validation** (seed {seed}; not the test split)"),
+        },
         p.budget_seconds / 60.0
     );
     let _ = write!(s, "| head |");

@@ -42,6 +42,14 @@ pub struct Args {
     /// Seed of the test renders (must differ from --train-seed).
     #[arg(long, default_value_t = 1)]
     pub test_seed: u64,
+    /// Evaluate on a validation split instead of the test split: as many renders per shape as
+    /// the test split, from --validation-seed, cached beside the training data. Choose
+    /// settings with it; report the test split once per final configuration.
+    #[arg(long)]
+    pub validation: bool,
+    /// Seed of the validation renders (must differ from --train-seed and --test-seed).
+    #[arg(long, default_value_t = 2)]
+    pub validation_seed: u64,
     /// Seed of the training runs (initialisation, data order, queries).
     #[arg(long, default_value_t = 0)]
     pub seed: u64,
@@ -87,6 +95,8 @@ pub fn run(a: Args) -> Result<()> {
         test_per_shape: a.test_per_shape,
         train_seed: a.train_seed,
         test_seed: a.test_seed,
+        validation: a.validation,
+        validation_seed: a.validation_seed,
         seed: a.seed,
         image_size: a.image_size,
         grid_level: a.grid_level,
