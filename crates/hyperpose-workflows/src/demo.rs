@@ -4,8 +4,7 @@
 //! and training curves, and writes a Markdown report — all into one folder.
 
 use anyhow::{bail, Context, Result};
-use hyperpose_data::loader::{open_examples, DataSource};
-use hyperpose_data::{Shape, Split};
+use hyperpose_data::Shape;
 use hyperpose_model::budget::{plan, train_within};
 use hyperpose_model::train::TrainOptions;
 use hyperpose_model::TrainConfig;
@@ -14,7 +13,7 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use crate::common::{check_grid_level, load_predictor, write_atomic};
+use crate::common::{check_grid_level, write_atomic};
 
 /// The demo's settings ([`DemoConfig::new`] gives `hyperpose demo`'s defaults).
 ///
@@ -207,7 +206,8 @@ pub fn run_demo(args: &DemoConfig) -> Result<DemoOutcome> {
 
     // 4. Pictures: one distribution per shape, and the training curves.
     say("[4/5] drawing distributions and training curves".into());
-    let plots = draw_distributions(&args.out, &data, args.grid_level, &Shape::SYMSOL1, &args.out.join("plots"))?;
+    let plots =
+        crate::plot::draw_distributions(&args.out, &data, args.grid_level, &Shape::SYMSOL1, &args.out.join("plots"))?;
     crate::plot::plot_curves(&args.out, Some(&args.out.join("curves.png")), 100.0)
         .context("drawing the training curves")?;
 
@@ -251,44 +251,6 @@ fn prepare_out(out: &Path, force: bool) -> Result<()> {
     std::fs::create_dir_all(out).with_context(|| format!("cannot create {}", out.display()))
 }
 
-/// One plotted test image.
-#[derive(Debug, Clone)]
-pub struct PlotFile {
-    /// Shape name.
-    pub shape: &'static str,
-    /// The PNG written.
-    pub path: PathBuf,
-}
-
-/// Draws the first test image of every shape in `shapes` (in the order the data holds them)
-/// with `run`'s density and the annotations, into `dir/{shape}.png`. The same data folder
-/// gives the same images for every run, so plots of two models compare image by image.
-pub fn draw_distributions(run: &Path, data: &Path, level: u32, shapes: &[Shape], dir: &Path) -> Result<Vec<PlotFile>> {
-    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
-    let predictor = load_predictor(run, "cpu")?;
-    let grid = HopfGrid::new(level)?;
-    let source = DataSource::Symsol { path: data.to_path_buf(), split: Split::Test, shapes: shapes.to_vec() };
-    let mut done = Vec::new();
-    let mut files = Vec::new();
-    for example in open_examples(&source)? {
-        let example = example?;
-        if done.contains(&example.shape) {
-            continue;
-        }
-        done.push(example.shape);
-        let density = predictor.density(&example.image, &grid)?;
-        let path = dir.join(format!("{}.png", example.shape.name()));
-        crate::plot::save_density_plot(&path, &grid, density.logits(), &example.equivalent, Some(&example.image))?;
-        files.push(PlotFile { shape: example.shape.name(), path });
-        if done.len() == shapes.len() {
-            break;
-        }
-    }
-    // Data order, not argument order, decided the loop; report in the order asked for.
-    files.sort_by_key(|f| shapes.iter().position(|s| s.name() == f.shape));
-    Ok(files)
-}
-
 struct ReportInputs<'a> {
     iterations: u64,
     train_seconds: f64,
@@ -301,7 +263,7 @@ struct ReportInputs<'a> {
     grid_level: u32,
     test_per_shape: usize,
     metrics: &'a serde_json::Value,
-    plots: &'a [PlotFile],
+    plots: &'a [crate::plot::PlotFile],
 }
 
 /// "ResNet-18" or "ResNet-18 at width 32".

@@ -13,7 +13,9 @@
 
 use crate::common::{check_grid_level, load_predictor};
 use anyhow::{bail, Context, Result};
+use hyperpose_data::loader::{open_examples, DataSource};
 use hyperpose_data::pascal3d::load_image;
+use hyperpose_data::{Shape, Split};
 use hyperpose_viz::Figure as _;
 use hyperpose_viz::{read_metrics, CurvesOptions, CurvesPlot, DistributionPlot, Format, PlotOptions};
 use so3_grid::{check_rotation, HopfGrid, Matrix3, Rotation3};
@@ -184,6 +186,44 @@ pub fn save_density_plot(
     DistributionPlot::from_grid_log_density(grid, log_density, &drawn, image)?
         .save(path)
         .with_context(|| format!("cannot write {}", path.display()))
+}
+
+/// One plotted test image.
+#[derive(Debug, Clone)]
+pub struct PlotFile {
+    /// Shape name.
+    pub shape: &'static str,
+    /// The PNG written.
+    pub path: PathBuf,
+}
+
+/// Draws the first test image of every shape in `shapes` (in the order the data holds them)
+/// with `run`'s density and the annotations, into `dir/{shape}.png`. The same data folder
+/// gives the same images for every run, so plots of two models compare image by image.
+pub fn draw_distributions(run: &Path, data: &Path, level: u32, shapes: &[Shape], dir: &Path) -> Result<Vec<PlotFile>> {
+    std::fs::create_dir_all(dir).with_context(|| format!("cannot create {}", dir.display()))?;
+    let predictor = load_predictor(run, "cpu")?;
+    let grid = HopfGrid::new(level)?;
+    let source = DataSource::Symsol { path: data.to_path_buf(), split: Split::Test, shapes: shapes.to_vec() };
+    let mut done = Vec::new();
+    let mut files = Vec::new();
+    for example in open_examples(&source)? {
+        let example = example?;
+        if done.contains(&example.shape) {
+            continue;
+        }
+        done.push(example.shape);
+        let density = predictor.density(&example.image, &grid)?;
+        let path = dir.join(format!("{}.png", example.shape.name()));
+        crate::plot::save_density_plot(&path, &grid, density.logits(), &example.equivalent, Some(&example.image))?;
+        files.push(PlotFile { shape: example.shape.name(), path });
+        if done.len() == shapes.len() {
+            break;
+        }
+    }
+    // Data order, not argument order, decided the loop; report in the order asked for.
+    files.sort_by_key(|f| shapes.iter().position(|s| s.name() == f.shape));
+    Ok(files)
 }
 
 /// A float32 or float64 .npy array as f64 values with its shape.

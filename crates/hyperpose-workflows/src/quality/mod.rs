@@ -503,7 +503,7 @@ pub(crate) struct RunResult {
     pub(crate) budget: BudgetSummary,
     pub(crate) probe_seconds_per_step: Option<f64>,
     pub(crate) eval: Value,
-    pub(crate) plots: Vec<crate::demo::PlotFile>,
+    pub(crate) plots: Vec<crate::plot::PlotFile>,
     /// The run's whole training configuration, recorded in the JSON.
     pub(crate) config: TrainConfig,
 }
@@ -594,7 +594,7 @@ fn run_one(
     .json;
     say(format!("[{label}] drawing distributions"));
     let plots =
-        crate::demo::draw_distributions(&dir, &p.eval_dir, p.plot_level, shapes, &out.join("plots").join(head.name()))?;
+        crate::plot::draw_distributions(&dir, &p.eval_dir, p.plot_level, shapes, &out.join("plots").join(head.name()))?;
     Ok(RunResult {
         head,
         shapes: shapes.to_vec(),

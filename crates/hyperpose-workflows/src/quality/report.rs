@@ -221,7 +221,11 @@ pub(crate) fn markdown(p: &QualityConfig, results: &Value, plots: &[(String, Pat
             }
             let _ = writeln!(s, " {:.2} | {:.0} | {} | {:.2} |", r.mean, r.spread_deg, r.steps, r.seconds_per_step);
         }
-        let _ = writeln!(s, "\nThe PyTorch rows are issue 9's reference on the same machine (level-4 grid).");
+        let _ = writeln!(
+            s,
+            "\nThe PyTorch rows are issue 9's reference, measured on 2026-12-14 on that day's host (level-4 grid), \
+             not beside this run: compare steps and s/step with care."
+        );
     }
     let _ = write!(s, "\nSpread (°) ↓ per shape:\n\n| head |");
     for name in order {
