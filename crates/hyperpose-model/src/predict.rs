@@ -66,9 +66,6 @@ pub fn image_features(model: &Model, image: &image::RgbImage, size: usize) -> Re
     model.features(&t)
 }
 
-/// ln π², the log volume of SO(3).
-const LN_PI2: f64 = 2.0 * 1.144_729_885_849_400_2;
-
 /// A grid level and its rotations as float32 rows.
 type GridRows = (u32, Arc<Vec<[f32; 9]>>);
 
@@ -215,9 +212,7 @@ impl Predictor {
     /// Log densities of one image on every rotation of `grid`, in grid index order:
     /// `log p = logit − logsumexp(grid) + ln N − ln π²`.
     pub fn log_density(&self, image: &image::RgbImage, grid: &HopfGrid) -> Result<Vec<f32>> {
-        let (_, mut l, shift) = self.on_grid(image, grid)?;
-        l.iter_mut().for_each(|v| *v = (f64::from(*v) + shift) as f32);
-        Ok(l)
+        Ok(self.density(image, grid)?.log_densities_f32())
     }
 
     /// Log densities of one image at any rotations, normalised over `grid` (so that at grid
@@ -228,17 +223,16 @@ impl Predictor {
         rotations: &[Rotation3<f64>],
         grid: &HopfGrid,
     ) -> Result<Vec<f32>> {
-        let (prepared, _, shift) = self.on_grid(image, grid)?;
+        let (prepared, density) = self.on_grid(image, grid)?;
         let queries: Vec<[f32; 9]> = rotations.iter().map(so3_grid::to_row_major_f32).collect();
         let at = self.model.prepared_logits_at(&prepared, &queries)?;
-        Ok(at.into_iter().map(|v| (f64::from(v) + shift) as f32).collect())
+        Ok(at.into_iter().map(|v| density.log_density_of_logit(f64::from(v)) as f32).collect())
     }
 
     /// The density of one image over `grid` (its logits, with the normaliser and entropy of
     /// the metrics crate).
     pub fn density(&self, image: &image::RgbImage, grid: &HopfGrid) -> Result<GridDensity> {
-        let (_, logits, _) = self.on_grid(image, grid)?;
-        GridDensity::from_logits(logits).map_err(|e| ModelError::Invalid(e.to_string()))
+        Ok(self.on_grid(image, grid)?.1)
     }
 
     /// The `k` most probable cells of `grid` pairwise more than `min_separation_deg` apart
@@ -264,8 +258,7 @@ impl Predictor {
                 opts.min_separation_deg
             )));
         }
-        let (prepared, logits, _) = self.on_grid(image, grid)?;
-        let density = GridDensity::from_logits(logits).map_err(|e| ModelError::Invalid(e.to_string()))?;
+        let (prepared, density) = self.on_grid(image, grid)?;
         let model = ModelDensity(&self.model);
         let start = grid.rotation(density.argmax());
         let mode = match &opts.refine {
@@ -302,12 +295,12 @@ impl Predictor {
         }
     }
 
-    /// The prepared image, its logits on `grid` and the shift `ln N − ln π² − logsumexp` that
-    /// turns a logit into a log density.
-    fn on_grid(&self, image: &image::RgbImage, grid: &HopfGrid) -> Result<(PreparedImage, Vec<f32>, f64)> {
+    /// The prepared image and its density on `grid` (whose normaliser turns any logit of the
+    /// image into a log density).
+    fn on_grid(&self, image: &image::RgbImage, grid: &HopfGrid) -> Result<(PreparedImage, GridDensity)> {
         let prepared = self.prepare(image)?;
-        let l = self.model.prepared_logits_on_grid(&prepared, grid, &self.grid_rows(grid))?;
-        let shift = (l.len() as f64).ln() - LN_PI2 - crate::density::logsumexp(&l);
-        Ok((prepared, l, shift))
+        let logits = self.model.prepared_logits_on_grid(&prepared, grid, &self.grid_rows(grid))?;
+        let density = GridDensity::from_logits(logits).map_err(|e| ModelError::Invalid(e.to_string()))?;
+        Ok((prepared, density))
     }
 }

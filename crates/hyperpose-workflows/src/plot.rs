@@ -123,9 +123,8 @@ pub fn plot_distribution(
     let grid = HopfGrid::new(grid_level)?;
     let density = predictor.density(&picture, &grid).with_context(|| format!("image {}", image.display()))?;
     // The masses are the softmax of the logits: the normaliser of the log density cancels.
-    let masses = hyperpose_viz::log_density_to_masses(density.logits(), grid.len())?;
-    let rotations = grid.rotations_row_major_f32();
-    let plot = DistributionPlot::new(&rotations, &masses, &truths, Some(&picture))?.with_options(options);
+    let plot = DistributionPlot::from_grid_log_density(&grid, density.logits(), &truths, Some(&picture))?
+        .with_options(options);
     plot.save(out).with_context(|| format!("cannot write {}", out.display()))
 }
 

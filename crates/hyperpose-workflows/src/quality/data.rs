@@ -17,12 +17,12 @@ const DATA_SPEC_FILE: &str = "hyperpose-quality-data.json";
 /// validation split into `eval_dir`, each in the TFDS layout and each unless its folder
 /// already holds exactly these renders.
 pub(crate) fn prepare_data(p: &QualityConfig, say: &dyn Fn(String)) -> Result<()> {
-    let both = Renders { train_per_shape: p.train_per_shape, train_seed: p.train_seed, eval_seed: p.test_seed };
-    render_cached(p, &p.data_dir, both, "test", say)?;
-    if let EvalSplit::Validation { seed } = p.eval_split {
+    let both = Renders { train_per_shape: p.train_per_shape, train_seed: p.train_seed, eval: EvalSplit::Test };
+    render_cached(p, &p.data_dir, both, say)?;
+    if let EvalSplit::Validation { .. } = p.eval_split {
         // The evaluated split alone: training reads data_dir's.
-        let validation = Renders { train_per_shape: 0, train_seed: p.train_seed, eval_seed: seed };
-        render_cached(p, &p.eval_dir, validation, "validation", say)?;
+        let validation = Renders { train_per_shape: 0, train_seed: p.train_seed, eval: p.eval_split };
+        render_cached(p, &p.eval_dir, validation, say)?;
     }
     Ok(())
 }
@@ -32,23 +32,28 @@ pub(crate) fn prepare_data(p: &QualityConfig, say: &dyn Fn(String)) -> Result<()
 struct Renders {
     train_per_shape: usize,
     train_seed: u64,
-    /// Seed of the folder's `test` split: the test or the validation renders.
-    eval_seed: u64,
+    /// What the folder's `test` split holds: the test or the validation renders.
+    eval: EvalSplit,
 }
 
 /// Renders `r` into `dir` unless its specification file says it holds them already.
-fn render_cached(p: &QualityConfig, dir: &Path, r: Renders, split: &str, say: &dyn Fn(String)) -> Result<()> {
+fn render_cached(p: &QualityConfig, dir: &Path, r: Renders, say: &dyn Fn(String)) -> Result<()> {
     let shapes = p.suite.shapes();
+    let split = r.eval.name();
+    let eval_seed = match r.eval {
+        EvalSplit::Test => p.test_seed,
+        EvalSplit::Validation { seed } => seed,
+    };
     let mut spec = json!({
         "shapes": shapes.iter().map(|s| s.name()).collect::<Vec<_>>(),
         "train_per_shape": r.train_per_shape,
         "test_per_shape": p.test_per_shape,
         "size": p.base.image_size,
         "train_seed": r.train_seed,
-        "test_seed": r.eval_seed,
+        "test_seed": eval_seed,
         "hyperpose_version": env!("CARGO_PKG_VERSION"),
     });
-    if split == "validation" {
+    if let EvalSplit::Validation { .. } = r.eval {
         // Its `test` split is the validation split: say so, so that it never reads as one.
         spec["split"] = json!("validation");
         spec["train_seed"] = Value::Null;
@@ -75,7 +80,7 @@ fn render_cached(p: &QualityConfig, dir: &Path, r: Renders, split: &str, say: &d
         r.train_per_shape,
         r.train_seed,
         p.test_per_shape,
-        r.eval_seed,
+        eval_seed,
         p.base.image_size,
         dir.display()
     ));
@@ -90,7 +95,7 @@ fn render_cached(p: &QualityConfig, dir: &Path, r: Renders, split: &str, say: &d
     };
     // Test indices start at TEST_INDEX_OFFSET: those examples come from the evaluation seed.
     write_tfds(dir, &write, move |shape, _seed, index, size| {
-        let seed = if index >= TEST_INDEX_OFFSET { r.eval_seed } else { r.train_seed };
+        let seed = if index >= TEST_INDEX_OFFSET { eval_seed } else { r.train_seed };
         synthetic_example(shape, seed, index, size)
     })
     .with_context(|| format!("rendering the benchmark data into {}", dir.display()))?;
