@@ -41,6 +41,8 @@ use nalgebra::{Rotation3, Vector3};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 
+use crate::Shape;
+
 /// Which in-plane turns the loader applies to training images.
 #[derive(Debug, Clone, Copy, PartialEq, Default)]
 pub enum InPlaneRotation {
@@ -177,16 +179,21 @@ impl Mirror {
     }
 }
 
-/// The mirror symmetry `P` of the SYMSOL solids in their own frame, row-major: the reflection
-/// `x → −x`, which maps each of the eight solids (marks included) onto itself, so one matrix
-/// serves every shape. The
-/// tetrahedron's frame is the cube corners' turned by `Rz(π/4)`, which turns their mirror
-/// plane `x = y` into `x = 0`; the icosahedron's vertices, the cyclic permutations of
-/// `(0, ±1, ±φ)`, take any sign change; the cone and the cylinder have their axes along z;
-/// tetX's red face is opposite a vertex with `x = 0`, and the marks of cylO and sphereX
-/// lie in the plane `x = 0` (checked against the renderer in the tests).
-pub fn object_mirror() -> [f64; 9] {
-    [-1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0]
+/// The mirror symmetry `P` of a SYMSOL solid in its own frame, row-major: a reflection that
+/// maps the solid, marks included, onto itself. For the unmarked solids and tetX it is
+/// `x → −x`: the tetrahedron's frame is the cube corners' turned by `Rz(π/4)`, which turns
+/// their mirror plane `x = y` into `x = 0`; the icosahedron's vertices, the cyclic
+/// permutations of `(0, ±1, ±φ)`, take any sign change; the cone and the cylinder have their
+/// axes along z; tetX's red face is opposite a vertex with `x = 0`. cylO's dot sits on the +x
+/// side, so its mirror is `y → −y`; sphereX's dot caps the stroke along `+(x+y)`, so its
+/// mirror swaps x and y (`x → −x` would move either mark: a label off by `Rz(π)` for cylO and
+/// `Rz(π/2)` for sphereX). Checked against the renderer's marks in its tests.
+pub fn object_mirror(shape: Shape) -> [f64; 9] {
+    match shape {
+        Shape::CylO => [1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0],
+        Shape::SphereX => [0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0],
+        _ => [-1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
+    }
 }
 
 /// The reflection of the world across the plane through the camera axis (world z) and the
@@ -206,10 +213,10 @@ fn mul3(a: &[f64; 9], b: &[f64; 9]) -> [f64; 9] {
     out
 }
 
-/// A row-major rotation label mirrored: `M·R·P` with `M` = [`world_mirror`] of `line_angle`
-/// and `P` = [`object_mirror`], in f64.
-pub fn mirror_label(rotation: &[f64; 9], line_angle: f64) -> [f64; 9] {
-    mul3(&mul3(&world_mirror(line_angle), rotation), &object_mirror())
+/// A row-major rotation label of `shape` mirrored: `M·R·P` with `M` = [`world_mirror`] of
+/// `line_angle` and `P` = [`object_mirror`] of `shape`, in f64.
+pub fn mirror_label(rotation: &[f64; 9], line_angle: f64, shape: Shape) -> [f64; 9] {
+    mul3(&mul3(&world_mirror(line_angle), rotation), &object_mirror(shape))
 }
 
 /// `image` mirrored across the line through its centre at `line_angle` radians
@@ -221,16 +228,22 @@ pub fn mirror_image(image: &RgbImage, line_angle: f64) -> RgbImage {
 
 /// A training example mirrored (or not) and then turned: the image resampled once, by the
 /// composite of the two, and the label `Rz(angle)·M·R·P` (or `Rz(angle)·R`) rounded once to
-/// f32. With `mirror = None` this is exactly [`rotate_image`] and [`roll_label`].
-pub fn mirror_and_roll(image: &RgbImage, rotation: &[f32; 9], mirror: Option<f64>, angle: f64) -> (RgbImage, [f32; 9]) {
-    let Some(line) = mirror else {
+/// f32. `mirror` is the mirror line's angle and the solid, whose [`object_mirror`] the label
+/// takes. With `mirror = None` this is exactly [`rotate_image`] and [`roll_label`].
+pub fn mirror_and_roll(
+    image: &RgbImage,
+    rotation: &[f32; 9],
+    mirror: Option<(f64, Shape)>,
+    angle: f64,
+) -> (RgbImage, [f32; 9]) {
+    let Some((line, shape)) = mirror else {
         return (rotate_image(image, angle), roll_label(rotation, angle));
     };
     let (c, s) = cos_sin(angle);
     let m = world_mirror(line);
     // Output pixel p samples the input at M·Rz(−angle)·p (M is its own inverse).
     let back = [[m[0] * c - m[1] * s, m[0] * s + m[1] * c], [m[3] * c - m[4] * s, m[3] * s + m[4] * c]];
-    let label = mirror_label(&rotation.map(f64::from), line);
+    let label = mirror_label(&rotation.map(f64::from), line, shape);
     let roll = [c, -s, 0.0, s, c, 0.0, 0.0, 0.0, 1.0];
     (warp_image(image, back), mul3(&roll, &label).map(|v| v as f32))
 }

@@ -746,7 +746,12 @@ impl Producer {
                 .into_par_iter()
                 .zip(positions)
                 .map(|((img, rot, label), p)| {
-                    let line = mirror.line_angle().filter(|_| mirror.flips(seed, p));
+                    // Mirrors are SYMSOL-only (checked when the loader is built), so the label
+                    // names the solid whose own mirror the label takes.
+                    let line = mirror
+                        .line_angle()
+                        .filter(|_| mirror.flips(seed, p))
+                        .and_then(|l| Shape::from_label(label.into()).map(|s| (l, s)));
                     let (img, rot) = augment::mirror_and_roll(&img, &rot, line, turn.angle(seed, p));
                     (img, rot, label)
                 })

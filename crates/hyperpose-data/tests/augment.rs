@@ -198,7 +198,7 @@ fn a_mirrored_render_is_the_render_of_the_mirrored_pose() {
         let shape = Shape::ALL[k % Shape::ALL.len()];
         let img = base.render(shape, r, 64);
         let mirrored = mirror_image(&img, line);
-        let label = rotation_of(&mirror_label(&so3_grid::to_row_major(r), line));
+        let label = rotation_of(&mirror_label(&so3_grid::to_row_major(r), line, shape));
         // A proper rotation, so the renderer can draw it.
         let lm = *label.matrix();
         assert!((lm.transpose() * lm - nalgebra::Matrix3::identity()).norm() < 1e-12);
@@ -208,7 +208,7 @@ fn a_mirrored_render_is_the_render_of_the_mirrored_pose() {
         // which is exact in geometry but mirrors the light with the scene.
         let unmirrored = mae(&mirrored, &img);
         let other = 0.3;
-        let label_other = rotation_of(&mirror_label(&so3_grid::to_row_major(r), other));
+        let label_other = rotation_of(&mirror_label(&so3_grid::to_row_major(r), other, shape));
         let off_light = mae(&mirror_image(&img, other), &base.render(shape, &label_other, 64));
         eprintln!("{shape:?}: {exact:.3} (unmirrored {unmirrored:.2}, across 17° {off_light:.2})");
         assert!(exact < 3.0, "{shape:?}: {exact}");
@@ -216,6 +216,43 @@ fn a_mirrored_render_is_the_render_of_the_mirrored_pose() {
         // its own mirror image, so it is told apart by the light alone).
         let wrong = unmirrored.max(off_light);
         assert!(wrong > 3.0 * exact.max(0.5), "{shape:?}: a wrong mirror is as close ({unmirrored}, {off_light})");
+    }
+}
+
+/// Pixels that show a mark (tetX's red face, cylO's and sphereX's red-brown marks): far
+/// redder than the grey body and the white background.
+fn mark_mask(img: &image::RgbImage) -> Vec<bool> {
+    img.pixels().map(|p| i32::from(p[0]) - i32::from(p[1]) > 60).collect()
+}
+
+#[test]
+fn a_mirrored_mark_lands_where_the_renderer_draws_it() {
+    // The whole-image error above barely sees a small mark in the wrong place (a dot is a
+    // few dozen of 4096 pixels), so compare the mark's own pixels, on views that show it.
+    let base = lit(0.0);
+    let line = LIGHT_LINE_DEG.to_radians();
+    for shape in [Shape::TetX, Shape::CylO, Shape::SphereX] {
+        let mut views = 0;
+        for r in uniform_rotations(7, 400).iter().filter(|r| hyperpose_data::render::marks_visible(shape, r)) {
+            let img = base.render(shape, r, 64);
+            let mirrored = mark_mask(&mirror_image(&img, line));
+            let seen = mirrored.iter().filter(|&&m| m).count();
+            if seen < 12 {
+                continue; // a mark seen edge-on: too few pixels to place
+            }
+            let label = rotation_of(&mirror_label(&so3_grid::to_row_major(r), line, shape));
+            let drawn = mark_mask(&base.render(shape, &label, 64));
+            let overlap = mirrored.iter().zip(&drawn).filter(|(a, b)| **a && **b).count();
+            assert!(
+                overlap * 10 >= seen * 7,
+                "{shape:?}: the mirrored image's mark ({seen} pixels) and the render's at the mirrored label overlap in {overlap}"
+            );
+            views += 1;
+            if views == 12 {
+                break;
+            }
+        }
+        assert!(views >= 6, "{shape:?}: only {views} views with a visible mark");
     }
 }
 
@@ -230,8 +267,8 @@ fn mirror_then_turn_is_one_resample_of_both() {
     assert_eq!(plain, rotate_image(&img, 0.7));
     assert_eq!(plain_label, roll_label(&rot, 0.7));
     // A quarter turn after the mirror: the label is Rz·M·R·P, the image the mirror turned.
-    let (both, label) = mirror_and_roll(&img, &rot, Some(line), FRAC_PI_2);
-    let want = camera_roll(FRAC_PI_2) * rotation_of(&mirror_label(&so3_grid::to_row_major(&r), line));
+    let (both, label) = mirror_and_roll(&img, &rot, Some((line, Shape::TetX)), FRAC_PI_2);
+    let want = camera_roll(FRAC_PI_2) * rotation_of(&mirror_label(&so3_grid::to_row_major(&r), line, Shape::TetX));
     let got = rotation_of(&label.map(f64::from));
     assert!(geodesic_distance(&got, &want) < 1e-6);
     let two_steps = rotate_image(&mirror_image(&img, line), FRAC_PI_2);
@@ -274,8 +311,9 @@ fn the_loader_mirrors_images_and_labels_together_and_resumes() {
                 flipped += 1;
                 // The same pose underneath: the plain item, turned back, then mirrored and turned.
                 let plain_rot = roll_label(&a.rotations[i], -turn);
-                let (_, want) =
-                    mirror_and_roll(&image::RgbImage::new(1, 1), &plain_rot, Some(LIGHT_LINE_DEG.to_radians()), turn);
+                let shape = Shape::from_label(a.labels[i].into()).expect("a SYMSOL label");
+                let line = LIGHT_LINE_DEG.to_radians();
+                let (_, want) = mirror_and_roll(&image::RgbImage::new(1, 1), &plain_rot, Some((line, shape)), turn);
                 let d =
                     geodesic_distance(&rotation_of(&b.rotations[i].map(f64::from)), &rotation_of(&want.map(f64::from)));
                 assert!(d < 1e-5, "batch {k} item {i}: {d}");

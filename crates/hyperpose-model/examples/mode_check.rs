@@ -51,8 +51,9 @@ fn main() -> Result<(), Box<dyn Error>> {
             misses += 1;
             let axis = (top * near.inverse()).axis_angle().map_or(nalgebra::Vector3::z(), |(a, _)| a.into_inner());
             println!(
-                "image {i:3}: peak {:5.1}° from the nearest mode, Δ axis (world) [{:5.2} {:5.2} {:5.2}]",
+                "image {i:3}: peak {:5.1}° from the nearest of {} modes, Δ axis (world) [{:5.2} {:5.2} {:5.2}]",
                 error.to_degrees(),
+                ex.equivalent.len(),
                 axis.x,
                 axis.y,
                 axis.z
