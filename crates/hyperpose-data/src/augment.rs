@@ -180,20 +180,13 @@ impl Mirror {
 }
 
 /// The mirror symmetry `P` of a SYMSOL solid in its own frame, row-major: a reflection that
-/// maps the solid, marks included, onto itself. For the unmarked solids and tetX it is
-/// `x → −x`: the tetrahedron's frame is the cube corners' turned by `Rz(π/4)`, which turns
-/// their mirror plane `x = y` into `x = 0`; the icosahedron's vertices, the cyclic
-/// permutations of `(0, ±1, ±φ)`, take any sign change; the cone and the cylinder have their
-/// axes along z; tetX's red face is opposite a vertex with `x = 0`. cylO's dot sits on the +x
-/// side, so its mirror is `y → −y`; sphereX's dot caps the stroke along `+(x+y)`, so its
-/// mirror swaps x and y (`x → −x` would move either mark: a label off by `Rz(π)` for cylO and
-/// `Rz(π/2)` for sphereX). Checked against the renderer's marks in its tests.
+/// maps the solid, marks included, onto itself. `x → −x` for the five SYMSOL I solids and
+/// tetX; `y → −y` for cylO, whose dot sits on the +x side; `x ↔ y` for sphereX, whose dot
+/// caps the stroke along `+(x+y)` (`x → −x` would move either mark: a label off by `Rz(π)`
+/// for cylO and `Rz(π/2)` for sphereX). Derived from the renderer's own mark positions, so
+/// that the two cannot disagree.
 pub fn object_mirror(shape: Shape) -> [f64; 9] {
-    match shape {
-        Shape::CylO => [1.0, 0.0, 0.0, 0.0, -1.0, 0.0, 0.0, 0.0, 1.0],
-        Shape::SphereX => [0.0, 1.0, 0.0, 1.0, 0.0, 0.0, 0.0, 0.0, 1.0],
-        _ => [-1.0, 0.0, 0.0, 0.0, 1.0, 0.0, 0.0, 0.0, 1.0],
-    }
+    crate::render::mirror_symmetry(shape)
 }
 
 /// The reflection of the world across the plane through the camera axis (world z) and the

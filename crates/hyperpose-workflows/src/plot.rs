@@ -214,7 +214,7 @@ pub fn draw_distributions(run: &Path, data: &Path, level: u32, shapes: &[Shape],
         done.push(example.shape);
         let density = predictor.density(&example.image, &grid)?;
         let path = dir.join(format!("{}.png", example.shape.name()));
-        crate::plot::save_density_plot(&path, &grid, density.logits(), &example.equivalent, Some(&example.image))?;
+        save_density_plot(&path, &grid, density.logits(), &example.equivalent, Some(&example.image))?;
         files.push(PlotFile { shape: example.shape.name(), path });
         if done.len() == shapes.len() {
             break;

@@ -405,6 +405,12 @@ fn marks_of(shape: Shape) -> &'static [Vector3<f64>] {
     &MARKS.get_or_init(|| Shape::ALL.iter().map(|&s| mark_points(s)).collect())[shape as usize]
 }
 
+/// The mirror symmetry of `shape`'s solid in its own frame, row-major (see
+/// [`crate::augment::object_mirror`]).
+pub(crate) fn mirror_symmetry(shape: Shape) -> [f64; 9] {
+    solids::mirror_symmetry(shape)
+}
+
 /// The default renderer, built once.
 pub fn default_renderer() -> &'static Renderer {
     static DEFAULT: OnceLock<Renderer> = OnceLock::new();

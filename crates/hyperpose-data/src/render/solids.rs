@@ -283,9 +283,7 @@ impl<'a> Posed<'a> {
                 1 => (Vector3::z(), Paint::Body),
                 _ => {
                     let p = self.origin(x, y) + h.depth * self.view;
-                    let paint = if *dot
-                        && (p - Vector3::new(CYL_RADIUS, 0.0, DOT_HEIGHT)).norm_squared() <= DOT_RADIUS * DOT_RADIUS
-                    {
+                    let paint = if *dot && (p - cyl_dot_centre()).norm_squared() <= DOT_RADIUS * DOT_RADIUS {
                         Paint::Mark
                     } else {
                         Paint::Body
@@ -432,6 +430,28 @@ fn quadratic_roots(a: f64, b: f64, c: f64) -> impl Iterator<Item = f64> {
 fn x_frame() -> (Vector3<f64>, [Vector3<f64>; 2]) {
     let s = std::f64::consts::FRAC_1_SQRT_2;
     (Vector3::z(), [Vector3::new(s, s, 0.0), Vector3::new(s, -s, 0.0)])
+}
+
+/// The centre of the cylO dot, on the curved side at azimuth 0.
+fn cyl_dot_centre() -> Vector3<f64> {
+    Vector3::new(CYL_RADIUS, 0.0, DOT_HEIGHT)
+}
+
+/// The mirror symmetry `P` of `shape`'s solid, marks included, row-major: the reflection
+/// across the plane through the z axis and a horizontal direction `a`, `P = 2·a·aᵀ − I` on
+/// x and y. Every solid here is symmetric about such a plane: for the unmarked solids and
+/// tetX it is `x = 0` (`a` = y; the tetrahedra's frames are the cube corners' turned by
+/// `Rz(π/4)`, which turns their mirror plane `x = y` into `x = 0`, and tetX's red face is
+/// opposite a vertex with `x = 0`); the marked cylO and sphereX need the plane through
+/// their dot, which the marks' own constants give here.
+pub(crate) fn mirror_symmetry(shape: Shape) -> [f64; 9] {
+    let dot = match shape {
+        Shape::CylO => cyl_dot_centre(),
+        Shape::SphereX => x_dot_centre(),
+        _ => Vector3::y(),
+    };
+    let a = Vector3::new(dot.x, dot.y, 0.0).normalize();
+    [2.0 * a.x * a.x - 1.0, 2.0 * a.x * a.y, 0.0, 2.0 * a.x * a.y, 2.0 * a.y * a.y - 1.0, 0.0, 0.0, 0.0, 1.0]
 }
 
 /// The centre of the sphereX dot: the end of the first stroke.
