@@ -112,12 +112,6 @@ impl DataSource {
             DataSource::Bop { .. } => "bop",
         }
     }
-
-    /// Whether the source is SYMSOL (rendered or read), whose solids' mirror symmetries are
-    /// known, so that mirror augmentation can be applied.
-    pub fn is_symsol(&self) -> bool {
-        matches!(self, DataSource::Synthetic { .. } | DataSource::Symsol { .. })
-    }
 }
 
 /// Loader settings.
@@ -147,8 +141,9 @@ pub struct LoaderConfig {
     pub in_plane_rotation: InPlaneRotation,
     /// Mirror images of the training images, their labels mirrored with them
     /// ([`crate::augment::Mirror`]), before any in-plane turn: item `p` is mirrored when
-    /// [`Mirror::flips`] of `(seed, p)` says so. SYMSOL sources only (the label's mirror needs
-    /// the solid's own mirror symmetry). The default mirrors nothing.
+    /// [`Mirror::flips`] of `(seed, p)` says so. HyperPose's own SYMSOL renders only, on the fly or
+    /// written by [`symsol::write_tfds`] (the label's mirror needs the renderer's object frames
+    /// and light). The default mirrors nothing.
     pub mirror: Mirror,
 }
 
@@ -761,6 +756,36 @@ impl Producer {
     }
 }
 
+/// Refuses mirrors of images that HyperPose did not render. A mirrored label takes the
+/// solid's own mirror symmetry in the renderer's object frame, with the renderer's marks
+/// (cylO's dot, sphereX's dot), and `mirror = "light"` the renderer's light direction; the
+/// published SYMSOL renders need share neither, so there a mirrored label could be turned.
+fn check_mirror_source(source: &DataSource, mirror: Mirror) -> Result<(), DataError> {
+    let path = match source {
+        DataSource::Synthetic { .. } => return Ok(()),
+        DataSource::Symsol { path, .. } => path,
+        _ => {
+            return Err(DataError::Config(format!(
+                "mirror = \"{}\" applies to SYMSOL data only: mirroring a {} image needs each object's own mirror \
+                 symmetry, which the dataset does not give",
+                mirror.name(),
+                source.kind()
+            )))
+        }
+    };
+    let ours = symsol::find_tfds_dir(path).is_some() && symsol::TfdsDir::open(path)?.written_by_hyperpose();
+    if ours {
+        return Ok(());
+    }
+    Err(DataError::Config(format!(
+        "mirror = \"{}\" needs HyperPose's own SYMSOL renders, and {} is not one (no dataset_info.json naming \
+         HyperPose as its writer): a mirrored label uses the solids' mirror symmetries, marks and light of \
+         HyperPose's renderer, which other renders need not share. Train on it with mirror = \"none\"",
+        mirror.name(),
+        path.display()
+    )))
+}
+
 impl Loader {
     /// Index `source` and start the background producer at `config.start_batch`.
     pub fn new(source: DataSource, config: LoaderConfig) -> Result<Loader, DataError> {
@@ -770,13 +795,8 @@ impl Loader {
         if config.image_size == 0 || config.image_size > 8192 {
             return Err(DataError::Config(format!("image_size {} is not in 1..=8192", config.image_size)));
         }
-        if config.mirror != Mirror::None && !source.is_symsol() {
-            return Err(DataError::Config(format!(
-                "mirror = \"{}\" applies to SYMSOL data only: mirroring a {} image needs each object's own mirror \
-                 symmetry, which the dataset does not give",
-                config.mirror.name(),
-                source.kind()
-            )));
+        if config.mirror != Mirror::None {
+            check_mirror_source(&source, config.mirror)?;
         }
         let plan = build_plan(&source, &config)?;
         let len = match &plan {

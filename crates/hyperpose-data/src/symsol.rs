@@ -269,6 +269,11 @@ pub struct Shard {
     pub expected_len: Option<u64>,
 }
 
+/// The `description` that [`write_tfds`] puts in `dataset_info.json`. It is how a folder says
+/// that its images are HyperPose's renders, whose solids' frames and light the mirror
+/// augmentation relies on ([`TfdsDir::written_by_hyperpose`]).
+pub const HYPERPOSE_DESCRIPTION: &str = "Synthetic renders of the SYMSOL solids (tet, cube, icosa, cone, cyl, tetX, cylO, sphereX) written by HyperPose in the symmetric_solids layout: image, shape label, rendering rotation and all equivalent rotations.";
+
 /// A TFDS-prepared `symmetric_solids/1.0.0/` folder.
 #[derive(Debug, Clone)]
 pub struct TfdsDir {
@@ -341,6 +346,12 @@ impl TfdsDir {
                 .map(|d| d.iter().filter_map(|v| v.as_str().and_then(|s| s.parse().ok()).or(v.as_i64())).collect());
         }
         Ok(TfdsDir { dir, info, image_shape })
+    }
+
+    /// Whether `dataset_info.json` carries [`HYPERPOSE_DESCRIPTION`]: the folder was written by
+    /// [`write_tfds`], not by TFDS from the published renders.
+    pub fn written_by_hyperpose(&self) -> bool {
+        self.info.as_ref().and_then(|i| i.get("description")).and_then(Value::as_str) == Some(HYPERPOSE_DESCRIPTION)
     }
 
     /// The shards of `split`, in shard order, checked to exist.
@@ -845,7 +856,7 @@ pub fn dataset_info_json(splits: &[(String, Vec<u64>, u64)]) -> Value {
         .collect();
     json!({
         "citation": "@inproceedings{implicitpdf2021,\n  title = {Implicit Representation of Probability Distributions on the Rotation Manifold},\n  author = {Murphy, Kieran and Esteves, Carlos and Jampani, Varun and Ramalingam, Srikumar and Makadia, Ameesh},\n  booktitle = {International Conference on Machine Learning},\n  year = {2021}\n}",
-        "description": "Synthetic renders of the SYMSOL solids (tet, cube, icosa, cone, cyl, tetX, cylO, sphereX) written by HyperPose in the symmetric_solids layout: image, shape label, rendering rotation and all equivalent rotations.",
+        "description": HYPERPOSE_DESCRIPTION,
         "fileFormat": "tfrecord",
         "location": {"urls": ["https://implicit-pdf.github.io"]},
         "moduleName": "tensorflow_datasets.datasets.symmetric_solids.symmetric_solids_dataset_builder",

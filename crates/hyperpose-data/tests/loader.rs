@@ -5,6 +5,7 @@ mod common;
 use std::collections::BTreeMap;
 
 use common::{fake_example, write_raw_layout, zip_dir};
+use hyperpose_data::augment::Mirror;
 use hyperpose_data::symsol::{self, WriteSpec};
 use hyperpose_data::{open_examples, Batch, DataError, DataSource, Loader, LoaderConfig, Shape, Split};
 
@@ -218,6 +219,33 @@ fn bad_requests_and_bad_data_are_errors() {
     assert!(matches!(err, DataError::Crc { .. }), "{err}");
     let missing = DataSource::Symsol { path: dir.path().into(), split: Split::Test, shapes: vec![Shape::Tet] };
     assert!(Loader::new(missing, config(1, 8, 0)).is_err());
+}
+
+#[test]
+fn mirrors_are_refused_for_renders_that_hyperpose_did_not_write() {
+    let mirrored = LoaderConfig { mirror: Mirror::Light, ..config(2, 12, 0) };
+    let dir = tempfile::tempdir().unwrap();
+    tfds(dir.path(), &[Shape::CylO, Shape::Cube], 3);
+    // Our own writer's folder: its mirrors are exact.
+    let batch = take(symsol_source(dir.path(), &Shape::ALL), mirrored.clone(), 1);
+    assert_eq!(batch[0].batch_size, 2);
+    // The same records described as TFDS describes the published renders.
+    let info_path = dir.path().join("symmetric_solids/1.0.0/dataset_info.json");
+    let mut info: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&info_path).unwrap()).unwrap();
+    info["description"] = "This is a pose estimation dataset, consisting of symmetric 3D shapes where multiple \
+                           orientations are visually indistinguishable."
+        .into();
+    std::fs::write(&info_path, serde_json::to_string(&info).unwrap()).unwrap();
+    let err = Loader::new(symsol_source(dir.path(), &Shape::ALL), mirrored.clone()).err().unwrap();
+    let msg = err.to_string();
+    assert!(matches!(err, DataError::Config(_)), "{msg}");
+    assert!(msg.contains("HyperPose's own SYMSOL renders") && msg.contains(&dir.path().display().to_string()), "{msg}");
+    // Without mirrors the folder loads, and a raw layout (never ours) is refused alike.
+    assert_eq!(take(symsol_source(dir.path(), &Shape::ALL), config(2, 12, 0), 1)[0].batch_size, 2);
+    let raw = tempfile::tempdir().unwrap();
+    write_raw_layout(raw.path(), &[Shape::Cube], 2);
+    let err = Loader::new(symsol_source(raw.path(), &Shape::ALL), mirrored).err().unwrap();
+    assert!(err.to_string().contains("HyperPose's own SYMSOL renders"), "{err}");
 }
 
 #[test]

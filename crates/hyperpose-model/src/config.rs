@@ -739,4 +739,21 @@ mod tests {
         let back = TrainConfig::from_toml(&cfg.to_toml(), Path::new("x.toml")).unwrap();
         assert_eq!(back, cfg);
     }
+
+    #[test]
+    fn a_concatenated_embedding_reads_from_toml_tables() {
+        let text =
+            "[model.embedding]\nkind = \"concat\"\n\n[[model.embedding.parts]]\nkind = \"wigner\"\nmax_degree = 3\n\n\
+                    [[model.embedding.parts]]\nkind = \"positional\"\nfrequencies = 4\nform = \"paper\"\n";
+        let cfg = TrainConfig::from_toml(text, Path::new("c.toml")).unwrap();
+        let want = EmbeddingConfig::Concat {
+            parts: vec![
+                EmbeddingConfig::Wigner { max_degree: 3 },
+                EmbeddingConfig::Positional { frequencies: 4, form: crate::PositionalFormConfig::Paper },
+            ],
+        };
+        assert_eq!(cfg.model.embedding, want);
+        assert_eq!(cfg.model.embedding.dim(), 84 + 72);
+        assert_eq!(TrainConfig::from_toml(&cfg.to_toml(), Path::new("c.toml")).unwrap(), cfg);
+    }
 }

@@ -5,7 +5,8 @@
 use candle_core::{Device, Result as CResult, Tensor};
 use serde::{Deserialize, Serialize};
 use so3_fourier::{
-    GaussianFourierFeatures, PositionalEncoding, RotationEmbedding, SirenBias, SirenInit, SirenLayer, WignerFeatures,
+    ConcatEmbedding, GaussianFourierFeatures, PositionalEncoding, RotationEmbedding, SirenBias, SirenInit, SirenLayer,
+    WignerFeatures,
 };
 
 use crate::error::{ModelError, Result};
@@ -55,6 +56,13 @@ pub enum EmbeddingConfig {
         /// Largest degree L.
         max_degree: usize,
     },
+    /// Fixed embeddings side by side (`so3_fourier::ConcatEmbedding`), each rotation's
+    /// features in the order of `parts`: in TOML, `kind = "concat"` and one
+    /// `[[model.embedding.parts]]` table per part. SIREN and nested concatenations are refused.
+    Concat {
+        /// The parts, at least one.
+        parts: Vec<EmbeddingConfig>,
+    },
 }
 
 impl Default for EmbeddingConfig {
@@ -71,6 +79,7 @@ impl EmbeddingConfig {
             EmbeddingConfig::Gaussian { features, .. } => 2 * features,
             EmbeddingConfig::Siren { features, .. } => features,
             EmbeddingConfig::Wigner { max_degree } => WignerFeatures::new(max_degree).dim(),
+            EmbeddingConfig::Concat { ref parts } => parts.iter().map(EmbeddingConfig::dim).sum(),
         }
     }
 
@@ -96,9 +105,38 @@ impl EmbeddingConfig {
                 }
                 return Ok(());
             }
+            EmbeddingConfig::Concat { ref parts } => {
+                if parts.is_empty() {
+                    return Err("a concat embedding needs at least one part".into());
+                }
+                for (i, part) in parts.iter().enumerate() {
+                    if matches!(part, EmbeddingConfig::Siren { .. } | EmbeddingConfig::Concat { .. }) {
+                        // SIREN's weights are parameters, named once; a part is a fixed map.
+                        return Err(format!(
+                            "concat part {i}: only fixed embeddings can be parts (not siren or concat)"
+                        ));
+                    }
+                    part.validate().map_err(|e| format!("concat part {i}: {e}"))?;
+                }
+                return Ok(());
+            }
         };
         fixed.validate().map_err(|e| e.to_string())
     }
+}
+
+/// A fixed embedding of a concatenation (validated: no SIREN, no nesting).
+fn fixed_part(cfg: &EmbeddingConfig) -> Result<Box<dyn RotationEmbedding>> {
+    Ok(match *cfg {
+        EmbeddingConfig::Positional { frequencies, form } => Box::new(positional(frequencies, form)),
+        EmbeddingConfig::Gaussian { features, sigma, seed } => {
+            Box::new(GaussianFourierFeatures::new(features, sigma, seed))
+        }
+        EmbeddingConfig::Wigner { max_degree } => Box::new(WignerFeatures::new(max_degree)),
+        EmbeddingConfig::Siren { .. } | EmbeddingConfig::Concat { .. } => {
+            return Err(ModelError::Invalid("only fixed embeddings can be concat parts".into()))
+        }
+    })
 }
 
 fn positional(frequencies: usize, form: PositionalFormConfig) -> PositionalEncoding {
@@ -147,6 +185,9 @@ impl Embedding {
                 Embedding::Fixed(Box::new(GaussianFourierFeatures::new(features, sigma, seed)))
             }
             EmbeddingConfig::Wigner { max_degree } => Embedding::Fixed(Box::new(WignerFeatures::new(max_degree))),
+            EmbeddingConfig::Concat { ref parts } => Embedding::Fixed(Box::new(ConcatEmbedding::new(
+                parts.iter().map(fixed_part).collect::<Result<Vec<_>>>()?,
+            ))),
             EmbeddingConfig::Siren { features, omega_0, bias } => {
                 let init = SirenInit { omega_0, features, bias: SirenBias::Constant(bias) };
                 let seed = ps.next_seed();

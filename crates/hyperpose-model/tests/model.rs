@@ -166,6 +166,29 @@ fn density_normalised_siren_gaussian_and_ipdf() {
 }
 
 #[test]
+fn density_normalised_with_a_concatenated_embedding() {
+    let parts = vec![
+        EmbeddingConfig::Wigner { max_degree: 2 },
+        EmbeddingConfig::Positional { frequencies: 1, form: hyperpose_model::PositionalFormConfig::Paper },
+    ];
+    let cfg = small(HeadConfig::Hyper { hidden: 16 }, EmbeddingConfig::Concat { parts });
+    assert_eq!(cfg.embedding.dim(), 35 + 18);
+    check_density(&cfg);
+    // A learnable or nested part is refused when the model is built.
+    for bad in [
+        EmbeddingConfig::Siren { features: 8, omega_0: 30.0, bias: 1.0 },
+        EmbeddingConfig::Concat { parts: vec![EmbeddingConfig::default()] },
+    ] {
+        let cfg = small(HeadConfig::Hyper { hidden: 16 }, EmbeddingConfig::Concat { parts: vec![bad] });
+        let Err(err) = Model::new(&cfg, &Device::Cpu, 0) else { panic!("a {cfg:?} part was accepted") };
+        let err = err.to_string();
+        assert!(err.contains("concat part 0"), "{err}");
+    }
+    let empty = small(HeadConfig::Hyper { hidden: 16 }, EmbeddingConfig::Concat { parts: vec![] });
+    assert!(Model::new(&empty, &Device::Cpu, 0).is_err());
+}
+
+#[test]
 fn hypernetwork_starts_near_the_uniform_loss() {
     let model =
         Model::new(&small(HeadConfig::Hyper { hidden: 256 }, EmbeddingConfig::default()), &Device::Cpu, 0).unwrap();

@@ -13,6 +13,7 @@
 //! | [`GaussianFourierFeatures`] (m×9 matrix B) | `cos(2π B r)` ×m, then `sin(2π B r)` ×m | 2m |
 //! | [`WignerFeatures`]`(L)` | real Wigner matrices `D^0, …, D^L`, each row-major | Σ(2l+1)² |
 //! | [`IdentityEmbedding`] | `r` itself | 9 |
+//! | [`ConcatEmbedding`] of parts | each part's features in turn | Σ part dims |
 //!
 //! `×9` runs over the nine matrix entries in row-major order
 //! (`r = [R00, R01, R02, R10, …, R22]`). With `m = 0` both positional forms
@@ -47,6 +48,7 @@
 
 #![warn(missing_docs)]
 
+mod concat;
 mod gaussian;
 mod positional;
 mod sincos;
@@ -55,6 +57,7 @@ mod wigner;
 
 use rayon::prelude::*;
 
+pub use concat::ConcatEmbedding;
 pub use gaussian::GaussianFourierFeatures;
 pub use positional::{IdentityEmbedding, PositionalEncoding, PositionalForm};
 pub use siren::{SirenBias, SirenInit, SirenLayer};
