@@ -773,6 +773,7 @@ fn check_mirror_source(source: &DataSource, mirror: Mirror) -> Result<(), DataEr
             )))
         }
     };
+    // No TFDS folder at all (a raw layout) is not ours either; a broken one is its reader's error.
     let ours = symsol::find_tfds_dir(path).is_some() && symsol::TfdsDir::open(path)?.written_by_hyperpose();
     if ours {
         return Ok(());

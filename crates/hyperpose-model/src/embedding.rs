@@ -83,9 +83,10 @@ impl EmbeddingConfig {
         }
     }
 
-    /// Rejects values that cannot make an embedding.
-    pub fn validate(&self) -> std::result::Result<(), String> {
-        let fixed = match *self {
+    /// The `so3-fourier` description of a fixed embedding; `None` for SIREN (its weights are
+    /// parameters) and for a concatenation.
+    fn fixed(&self) -> Option<so3_fourier::EmbeddingConfig> {
+        Some(match *self {
             EmbeddingConfig::Positional { frequencies, form } => so3_fourier::EmbeddingConfig::Positional {
                 frequencies,
                 form: match form {
@@ -97,46 +98,37 @@ impl EmbeddingConfig {
                 so3_fourier::EmbeddingConfig::Gaussian { features, sigma, seed }
             }
             EmbeddingConfig::Wigner { max_degree } => so3_fourier::EmbeddingConfig::WignerD { max_degree },
-            EmbeddingConfig::Siren { features, omega_0, .. } => {
-                if features == 0 || !(omega_0.is_finite() && omega_0 > 0.0) {
-                    return Err(format!(
-                        "SIREN needs features > 0 and a finite omega_0 > 0 (got {features}, {omega_0})"
-                    ));
-                }
-                return Ok(());
+            EmbeddingConfig::Siren { .. } | EmbeddingConfig::Concat { .. } => return None,
+        })
+    }
+
+    /// Rejects values that cannot make an embedding.
+    pub fn validate(&self) -> std::result::Result<(), String> {
+        if let Some(fixed) = self.fixed() {
+            return fixed.validate().map_err(|e| e.to_string());
+        }
+        match *self {
+            EmbeddingConfig::Siren { features, omega_0, .. }
+                if features == 0 || !(omega_0.is_finite() && omega_0 > 0.0) =>
+            {
+                Err(format!("SIREN needs features > 0 and a finite omega_0 > 0 (got {features}, {omega_0})"))
             }
             EmbeddingConfig::Concat { ref parts } => {
                 if parts.is_empty() {
                     return Err("a concat embedding needs at least one part".into());
                 }
                 for (i, part) in parts.iter().enumerate() {
-                    if matches!(part, EmbeddingConfig::Siren { .. } | EmbeddingConfig::Concat { .. }) {
-                        // SIREN's weights are parameters, named once; a part is a fixed map.
-                        return Err(format!(
-                            "concat part {i}: only fixed embeddings can be parts (not siren or concat)"
-                        ));
-                    }
-                    part.validate().map_err(|e| format!("concat part {i}: {e}"))?;
+                    // SIREN's weights are parameters, named once; a part is a fixed map.
+                    let fixed = part.fixed().ok_or_else(|| {
+                        format!("concat part {i}: only fixed embeddings can be parts (not siren or concat)")
+                    })?;
+                    fixed.validate().map_err(|e| format!("concat part {i}: {e}"))?;
                 }
-                return Ok(());
+                Ok(())
             }
-        };
-        fixed.validate().map_err(|e| e.to_string())
+            _ => Ok(()),
+        }
     }
-}
-
-/// A fixed embedding of a concatenation (validated: no SIREN, no nesting).
-fn fixed_part(cfg: &EmbeddingConfig) -> Result<Box<dyn RotationEmbedding>> {
-    Ok(match *cfg {
-        EmbeddingConfig::Positional { frequencies, form } => Box::new(positional(frequencies, form)),
-        EmbeddingConfig::Gaussian { features, sigma, seed } => {
-            Box::new(GaussianFourierFeatures::new(features, sigma, seed))
-        }
-        EmbeddingConfig::Wigner { max_degree } => Box::new(WignerFeatures::new(max_degree)),
-        EmbeddingConfig::Siren { .. } | EmbeddingConfig::Concat { .. } => {
-            return Err(ModelError::Invalid("only fixed embeddings can be concat parts".into()))
-        }
-    })
 }
 
 fn positional(frequencies: usize, form: PositionalFormConfig) -> PositionalEncoding {
@@ -185,8 +177,9 @@ impl Embedding {
                 Embedding::Fixed(Box::new(GaussianFourierFeatures::new(features, sigma, seed)))
             }
             EmbeddingConfig::Wigner { max_degree } => Embedding::Fixed(Box::new(WignerFeatures::new(max_degree))),
+            // Validated above: every part is fixed.
             EmbeddingConfig::Concat { ref parts } => Embedding::Fixed(Box::new(ConcatEmbedding::new(
-                parts.iter().map(fixed_part).collect::<Result<Vec<_>>>()?,
+                parts.iter().filter_map(EmbeddingConfig::fixed).map(|f| f.build()).collect(),
             ))),
             EmbeddingConfig::Siren { features, omega_0, bias } => {
                 let init = SirenInit { omega_0, features, bias: SirenBias::Constant(bias) };
