@@ -6,7 +6,7 @@ use anyhow::Result;
 use hyperpose_model::bench::{
     density, median, parity, predictor_density, train_step_kernels, train_step_profile, TrainStepBench,
 };
-use hyperpose_model::Kernels;
+use hyperpose_model::{HeadConfig, Kernels};
 use serde_json::{json, Value};
 use std::path::Path;
 
@@ -27,19 +27,30 @@ pub struct StepSpec {
     pub queries: usize,
     /// `hyper` or `ipdf`.
     pub head: String,
+    /// The head's width (the generated MLP's hidden layer, or each of IPDF's dense layers);
+    /// `None`: the paper's 256.
+    pub hidden: Option<usize>,
     /// `cpu` or `cuda`.
     pub device: String,
 }
 
 impl StepSpec {
     fn bench(&self, runs: usize) -> Result<TrainStepBench> {
+        let mut head = head_by_name(&self.head)?;
+        if let Some(h) = self.hidden {
+            anyhow::ensure!(h > 0, "--hidden 0: the head needs at least one unit");
+            match &mut head {
+                HeadConfig::Hyper { hidden } => *hidden = h,
+                HeadConfig::Ipdf { width, .. } => *width = h,
+            }
+        }
         Ok(TrainStepBench {
             backbone: backbone_by_name(&self.backbone)?,
             width: self.backbone_width,
             size: self.size,
             batch: self.batch,
             queries: self.queries,
-            head: head_by_name(&self.head)?,
+            head,
             runs,
             device: self.device.clone(),
         })
@@ -91,6 +102,11 @@ pub fn train_step_lines(spec: &StepSpec, runs: usize, kernels: &str, profile: bo
         train_step_kernels(&b, k)?
     };
     let mut line = spec.describe("train-step");
+    // The width of the model that was timed, not of the flag.
+    line["hidden"] = json!(match b.head {
+        HeadConfig::Hyper { hidden } => hidden,
+        HeadConfig::Ipdf { width, .. } => width,
+    });
     line["kernels"] = json!(kernels);
     line["profile"] = json!(profile);
     lines.push(with_times(line, &times));

@@ -90,8 +90,8 @@ pub const TUNED_CONFIG_PATH: &str = "configs/symsol1-lite-cpu.toml";
 
 /// What a 30-minute `bench quality` run of the tuned recipe reaches (level-4 average log
 /// likelihood on the benchmark's 50 test renders per shape, seeds 0, 1 and 2:
-/// docs/results/exp-ftz-30min-s{0,1,2}.json, docs/results.md).
-const TUNED_30_MIN: &str = "4.35, 4.42 and 4.34 on seeds 0, 1 and 2";
+/// docs/results/exp-h512-test-l4-30min-s{0,1,2}.json, docs/results.md).
+const TUNED_30_MIN: &str = "5.12, 4.77 and 4.95 on seeds 0, 1 and 2";
 
 /// The demo's training configuration: the tuned recipe or `path`, for SYMSOL I rendered on
 /// the fly at `size`² from `seed`.
@@ -286,8 +286,8 @@ fn report_markdown(r: &ReportInputs) -> String {
          s/step) on synthetic SYMSOL I renders at {}×{}, batch {}, {} queries; final training loss {:.3} (uniform: \
          ln {} = {:.2}).\n",
         match r.cfg.model.head {
-            hyperpose_model::HeadConfig::Hyper { .. } => "HyperPosePDF head",
-            _ => "Implicit-PDF head",
+            hyperpose_model::HeadConfig::Hyper { hidden } => format!("HyperPosePDF head (a generated MLP of {hidden})"),
+            hyperpose_model::HeadConfig::Ipdf { width, layers } => format!("Implicit-PDF head ({layers} × {width})"),
         },
         backbone_name(r.cfg),
         r.config,

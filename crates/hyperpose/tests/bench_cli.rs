@@ -23,6 +23,24 @@ fn train_step_times_a_narrow_backbone_and_says_so() {
 }
 
 #[test]
+fn train_step_times_the_head_width_it_is_given() {
+    for (flags, hidden) in
+        [(&[][..], 256), (&["--hidden", "48"][..], 48), (&["--head", "ipdf", "--hidden", "40"][..], 40)]
+    {
+        let o = hyperpose(&[&TINY[..], flags].concat());
+        assert!(o.status.success(), "{flags:?}: {}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value =
+            serde_json::from_str(String::from_utf8(o.stdout).unwrap().trim()).expect("one JSON line");
+        assert_eq!(v["hidden"], hidden, "{flags:?}");
+    }
+    let o = hyperpose(&[&TINY[..], &["--hidden", "0"]].concat());
+    assert!(!o.status.success());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(err.contains("--hidden 0"), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+}
+
+#[test]
 fn train_step_refuses_a_zero_width_backbone() {
     let o = hyperpose(&[&TINY[..], &["--backbone-width", "0"]].concat());
     assert!(!o.status.success());

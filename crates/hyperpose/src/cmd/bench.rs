@@ -26,12 +26,16 @@ pub struct ModelFlags {
     /// Head: hyper or ipdf.
     #[arg(long, default_value = "hyper")]
     head: String,
+    /// The head's width: the generated MLP's hidden layer (hyper; the model config's
+    /// `[model.head] hidden`) or each dense layer (ipdf) [default: 256, the paper's].
+    #[arg(long)]
+    hidden: Option<usize>,
 }
 
 impl ModelFlags {
     fn spec(self, batch: usize, queries: usize, device: String) -> StepSpec {
-        let ModelFlags { backbone, backbone_width, size, head } = self;
-        StepSpec { backbone, backbone_width, size, batch, queries, head, device }
+        let ModelFlags { backbone, backbone_width, size, head, hidden } = self;
+        StepSpec { backbone, backbone_width, size, batch, queries, head, hidden, device }
     }
 }
 
