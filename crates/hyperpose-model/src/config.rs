@@ -504,7 +504,7 @@ impl TrainConfig {
         if self.model.backbone_width == 0 {
             return bad("backbone_width must be at least 1".into());
         }
-        if let HeadConfig::Hyper { hidden: 0 } | HeadConfig::Ipdf { width: 0, .. } = self.model.head {
+        if self.model.head.width() == 0 {
             return bad("head width must be at least 1".into());
         }
         if let Err(m) = self.model.embedding.validate() {

@@ -63,6 +63,24 @@ impl Default for HeadConfig {
     }
 }
 
+impl HeadConfig {
+    /// The head's width: the generated MLP's hidden units, or each of IPDF's layers.
+    pub fn width(&self) -> usize {
+        match *self {
+            HeadConfig::Hyper { hidden } => hidden,
+            HeadConfig::Ipdf { width, .. } => width,
+        }
+    }
+
+    /// The same head at width `w` (IPDF keeps its number of layers).
+    pub fn with_width(self, w: usize) -> HeadConfig {
+        match self {
+            HeadConfig::Hyper { .. } => HeadConfig::Hyper { hidden: w },
+            HeadConfig::Ipdf { layers, .. } => HeadConfig::Ipdf { width: w, layers },
+        }
+    }
+}
+
 #[derive(Debug, Clone)]
 struct Linear {
     weight: Tensor,

@@ -6,7 +6,7 @@ use anyhow::Result;
 use hyperpose_model::bench::{
     density, median, parity, predictor_density, train_step_kernels, train_step_profile, TrainStepBench,
 };
-use hyperpose_model::{HeadConfig, Kernels};
+use hyperpose_model::Kernels;
 use serde_json::{json, Value};
 use std::path::Path;
 
@@ -39,10 +39,7 @@ impl StepSpec {
         let mut head = head_by_name(&self.head)?;
         if let Some(h) = self.hidden {
             anyhow::ensure!(h > 0, "--hidden 0: the head needs at least one unit");
-            match &mut head {
-                HeadConfig::Hyper { hidden } => *hidden = h,
-                HeadConfig::Ipdf { width, .. } => *width = h,
-            }
+            head = head.with_width(h);
         }
         Ok(TrainStepBench {
             backbone: backbone_by_name(&self.backbone)?,
@@ -103,10 +100,7 @@ pub fn train_step_lines(spec: &StepSpec, runs: usize, kernels: &str, profile: bo
     };
     let mut line = spec.describe("train-step");
     // The width of the model that was timed, not of the flag.
-    line["hidden"] = json!(match b.head {
-        HeadConfig::Hyper { hidden } => hidden,
-        HeadConfig::Ipdf { width, .. } => width,
-    });
+    line["hidden"] = json!(b.head.width());
     line["kernels"] = json!(kernels);
     line["profile"] = json!(profile);
     lines.push(with_times(line, &times));
