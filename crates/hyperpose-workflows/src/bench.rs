@@ -103,6 +103,7 @@ pub fn train_step_lines(spec: &StepSpec, runs: usize, kernels: &str, profile: bo
     line["hidden"] = json!(b.head.width());
     line["kernels"] = json!(kernels);
     line["profile"] = json!(profile);
+    line["elementwise_threads"] = json!(hyperpose_model::threads::elementwise_threads());
     lines.push(with_times(line, &times));
     Ok(lines)
 }

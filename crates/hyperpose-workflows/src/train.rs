@@ -296,6 +296,7 @@ pub fn record_invocation(run_dir: &std::path::Path) -> anyhow::Result<()> {
         "os": std::env::consts::OS,
         "arch": std::env::consts::ARCH,
         "subnormals_flushed": hyperpose_model::fpenv::flushing(),
+        "elementwise_threads": hyperpose_model::threads::elementwise_threads(),
         "unix_time": unix,
     });
     match info.get_mut("invocations").and_then(|v| v.as_array_mut()) {

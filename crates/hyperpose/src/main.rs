@@ -21,7 +21,10 @@ use clap::{Parser, Subcommand};
 const ENV_HELP: &str =
     "Environment:\n  HYPERPOSE_SUBNORMALS=keep   compute subnormal floats as IEEE 754 says instead of \
 flushing them to zero (the default, as TensorFlow does: a sharp model's gradients are full of \
-them, and kept they slow a CPU training step by up to 1.7x; docs/performance.md)";
+them, and kept they slow a CPU training step by up to 1.7x; docs/performance.md)\n  \
+CANDLE_NUM_THREADS=N        run candle's element-wise ops on N threads instead of the \
+calling one alone (the default: its pool's spinning workers take the cores that the matrix \
+products need, 14% of a step on 2 cores; docs/performance.md)";
 
 /// HyperPose: full probability distributions over 3D rotations from one RGB image.
 #[derive(Parser)]
@@ -68,6 +71,8 @@ fn set_subnormals() -> anyhow::Result<()> {
 }
 
 fn main() {
+    // Before anything else, while this is the only thread (hyperpose_model::threads).
+    hyperpose_model::threads::prefer_serial_elementwise();
     let cli = Cli::parse();
     let result = set_subnormals().and_then(|()| match cli.command {
         Command::Demo(args) => cmd::demo::run(args),

@@ -66,3 +66,21 @@ fn parity_compares_the_fused_cpu_kernels_with_candle_and_refuses_a_missing_gpu()
         assert!(!o.status.success() && err.contains("CUDA") && !err.contains("panicked"), "{err}");
     }
 }
+
+#[test]
+fn candle_runs_element_wise_ops_on_the_calling_thread_unless_told_otherwise() {
+    let threads = |env: Option<&str>| {
+        let mut c = Command::new(env!("CARGO_BIN_EXE_hyperpose"));
+        c.args(TINY).env_remove("CANDLE_NUM_THREADS").env_remove("CANDLE_BARRIER_POOL_SPIN_LIMIT");
+        if let Some(n) = env {
+            c.env("CANDLE_NUM_THREADS", n);
+        }
+        let o = c.output().expect("the hyperpose binary runs");
+        assert!(o.status.success(), "{env:?}: {}", String::from_utf8_lossy(&o.stderr));
+        let v: serde_json::Value =
+            serde_json::from_str(String::from_utf8(o.stdout).unwrap().trim()).expect("one JSON line");
+        v["elementwise_threads"].as_u64().expect("elementwise_threads")
+    };
+    assert_eq!(threads(None), 1);
+    assert_eq!(threads(Some("3")), 3, "the user's choice stands");
+}
