@@ -7,6 +7,11 @@
 //! ```sh
 //! cargo run --release -p hyperpose-model --example mode_balance -- RUN_DIR DATA_DIR [test|train] [IMAGES_PER_SHAPE (50)]
 //! ```
+//!
+//! Prints one JSON line per shape: `mean_log_p` (the benchmark's figure), `log_mean_p` (the
+//! same mass spread evenly), `gap`, `rendered_log_p` (at the rotation the image was rendered
+//! and labelled with: above `mean_log_p` on training images means the labels are
+//! remembered), and the weakest and strongest mode's log density, each averaged over images.
 
 use hyperpose_data::{loader::write_planar, symsol, Shape, Split};
 use hyperpose_model::{density::logsumexp, Model};
@@ -26,7 +31,6 @@ fn main() -> Result<(), Box<dyn Error>> {
     };
     let (model, _) = Model::load(Path::new(&args[0]))?;
     let grid = HopfGrid::new(4)?;
-    println!("shape   mean log p | log mean p | gap | rendering rotation's log p | min, max mode (mean)");
     for shape in Shape::SYMSOL1 {
         let (mut metric, mut balanced, mut rendered, mut lo, mut hi, mut n) = (0f64, 0f64, 0f64, 0f64, 0f64, 0u64);
         for ex in symsol::examples(Path::new(&args[1]), split, &[shape])?.take(per_shape) {
@@ -52,16 +56,18 @@ fn main() -> Result<(), Box<dyn Error>> {
             return Err(format!("no {} images in the {} split of {}", shape.name(), split.name(), args[1]).into());
         }
         let n = n as f64;
-        println!(
-            "{:6} {:10.2} | {:10.2} | {:4.2} | {:5.2} | {:5.2}, {:5.2}",
-            shape.name(),
-            metric / n,
-            balanced / n,
-            (balanced - metric) / n,
-            rendered / n,
-            lo / n,
-            hi / n
-        );
+        let line = serde_json::json!({
+            "shape": shape.name(),
+            "split": split.name(),
+            "images": n,
+            "mean_log_p": metric / n,
+            "log_mean_p": balanced / n,
+            "gap": (balanced - metric) / n,
+            "rendered_log_p": rendered / n,
+            "weakest_mode_log_p": lo / n,
+            "strongest_mode_log_p": hi / n,
+        });
+        println!("{line}");
     }
     Ok(())
 }
