@@ -1,11 +1,11 @@
 //! Which threads run candle's element-wise ops on the CPU.
 //!
-//! candle splits an element-wise op of 64 Ki elements or more (a ReLU, a residual sum, a
-//! batch norm's scale over a ResNet's first stages) over a barrier pool of its own, beside
-//! rayon's pool that runs the matrix products and HyperPose's fused kernels. After each op
-//! the pool's workers spin for 25 000 pauses before they sleep, on the cores that rayon's
-//! threads need for the product that follows, and an op that finds a worker asleep waits for
-//! it to wake. On the 2-core machine of docs/performance.md ("candle's element-wise
+//! candle splits an element-wise op of 64 Ki elements or more (over a ResNet's first stages:
+//! a sum of two gradients in the backward pass, a cast, a ReLU outside the fused kernels)
+//! over a barrier pool of its own, beside rayon's pool that runs the matrix products and
+//! HyperPose's fused kernels. After each op the pool's workers spin for 25 000 pauses before
+//! they sleep, on the cores that rayon's threads need for the product that follows, and an
+//! op that finds a worker asleep waits for it to wake. On the 2-core machine of docs/performance.md ("candle's element-wise
 //! workers") a training step of the tuned model is 14 % faster with the ops on the calling
 //! thread alone. The ops are element by element, so the results are bit for bit the same.
 //!
