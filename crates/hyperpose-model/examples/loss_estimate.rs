@@ -8,11 +8,12 @@
 //! cargo run --release -p hyperpose-model --example loss_estimate -- RUN_DIR DATA_DIR [test|train] [IMAGES_PER_SHAPE]
 //! ```
 
-use hyperpose_data::{loader::write_planar, symsol, Shape, Split};
-use hyperpose_model::{density::logsumexp, train::make_queries, Model};
+mod common;
+
+use hyperpose_data::{symsol, Shape};
+use hyperpose_model::{density::logsumexp, train::make_queries};
 use so3_grid::HopfGrid;
 use std::error::Error;
-use std::path::Path;
 
 /// Query counts the estimate is taken at.
 const QUERIES: [usize; 4] = [256, 1024, 4096, 16384];
@@ -20,28 +21,16 @@ const QUERIES: [usize; 4] = [256, 1024, 4096, 16384];
 const DRAWS: u64 = 4;
 
 fn main() -> Result<(), Box<dyn Error>> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    if args.len() < 2 {
-        return Err("usage: loss_estimate RUN_DIR DATA_DIR [test|train] [IMAGES_PER_SHAPE (20)]".into());
-    }
-    let split: Split = args.get(2).map_or("test", String::as_str).parse()?;
-    let per_shape: usize = match args.get(3) {
-        Some(s) => s.parse().map_err(|e| format!("IMAGES_PER_SHAPE `{s}`: {e}"))?,
-        None => 20,
-    };
-    let (model, _) = Model::load(Path::new(&args[0]))?;
+    let common::RunArgs { model, data, split, per_shape } = common::run_args("loss_estimate", 20)?;
     let grid = HopfGrid::new(4)?;
     let ln_pi2 = std::f64::consts::PI.powi(2).ln();
     println!("shape  exact | estimate (softmax_gt) at N = {QUERIES:?}");
     for shape in Shape::SYMSOL1 {
         let (mut estimate, mut share) = ([0f64; QUERIES.len()], [0f64; QUERIES.len()]);
         let (mut exact, mut n) = (0f64, 0u64);
-        for ex in symsol::examples(Path::new(&args[1]), split, &[shape])?.take(per_shape) {
+        for ex in symsol::examples(&data, split, &[shape])?.take(per_shape) {
             let ex = ex?;
-            let (w, h) = ex.image.dimensions();
-            let mut planar = vec![0f32; 3 * (w * h) as usize];
-            write_planar(&ex.image, &mut planar);
-            let image = model.images_tensor(&planar, 1, h as usize, w as usize)?;
+            let image = common::image_tensor(&model, &ex.image)?;
             let features = model.features(&image)?;
             let gt = so3_grid::to_row_major_f32(&ex.rotation);
             for (k, &q) in QUERIES.iter().enumerate() {
@@ -57,7 +46,9 @@ fn main() -> Result<(), Box<dyn Error>> {
             n += 1;
         }
         if n == 0 {
-            return Err(format!("no {} images in the {} split of {}", shape.name(), split.name(), args[1]).into());
+            return Err(
+                format!("no {} images in the {} split of {}", shape.name(), split.name(), data.display()).into()
+            );
         }
         let draws = (n * DRAWS) as f64;
         print!("{:6} {:5.2} |", shape.name(), exact / n as f64);

@@ -13,32 +13,21 @@
 //! and labelled with: above `mean_log_p` on training images means the labels are
 //! remembered), and the weakest and strongest mode's log density, each averaged over images.
 
-use hyperpose_data::{loader::write_planar, symsol, Shape, Split};
-use hyperpose_model::{density::logsumexp, Model};
+mod common;
+
+use hyperpose_data::{symsol, Shape};
+use hyperpose_model::density::logsumexp;
 use so3_grid::HopfGrid;
 use std::error::Error;
-use std::path::Path;
 
 fn main() -> Result<(), Box<dyn Error>> {
-    let args: Vec<String> = std::env::args().skip(1).collect();
-    if args.len() < 2 {
-        return Err("usage: mode_balance RUN_DIR DATA_DIR [test|train] [IMAGES_PER_SHAPE (50)]".into());
-    }
-    let split: Split = args.get(2).map_or("test", String::as_str).parse()?;
-    let per_shape: usize = match args.get(3) {
-        Some(s) => s.parse().map_err(|e| format!("IMAGES_PER_SHAPE `{s}`: {e}"))?,
-        None => 50,
-    };
-    let (model, _) = Model::load(Path::new(&args[0]))?;
+    let common::RunArgs { model, data, split, per_shape } = common::run_args("mode_balance", 50)?;
     let grid = HopfGrid::new(4)?;
     for shape in Shape::SYMSOL1 {
         let (mut metric, mut balanced, mut rendered, mut lo, mut hi, mut n) = (0f64, 0f64, 0f64, 0f64, 0f64, 0u64);
-        for ex in symsol::examples(Path::new(&args[1]), split, &[shape])?.take(per_shape) {
+        for ex in symsol::examples(&data, split, &[shape])?.take(per_shape) {
             let ex = ex?;
-            let (w, h) = ex.image.dimensions();
-            let mut planar = vec![0f32; 3 * (w * h) as usize];
-            write_planar(&ex.image, &mut planar);
-            let image = model.images_tensor(&planar, 1, h as usize, w as usize)?;
+            let image = common::image_tensor(&model, &ex.image)?;
             let modes: Vec<f64> =
                 model.log_density_at(&image, &ex.equivalent, &grid)?.into_iter().map(f64::from).collect();
             if modes.is_empty() {
@@ -53,7 +42,9 @@ fn main() -> Result<(), Box<dyn Error>> {
             n += 1;
         }
         if n == 0 {
-            return Err(format!("no {} images in the {} split of {}", shape.name(), split.name(), args[1]).into());
+            return Err(
+                format!("no {} images in the {} split of {}", shape.name(), split.name(), data.display()).into()
+            );
         }
         let n = n as f64;
         let line = serde_json::json!({

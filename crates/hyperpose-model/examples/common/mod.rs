@@ -1,0 +1,48 @@
+//! What the diagnostic examples share: their command line and one SYMSOL image as the model's
+//! input.
+
+#![allow(dead_code)] // each example uses its part
+
+use candle_core::Tensor;
+use hyperpose_data::{loader::write_planar, Split};
+use hyperpose_model::Model;
+use std::error::Error;
+use std::path::{Path, PathBuf};
+
+/// `RUN_DIR DATA_DIR [test|train] [IMAGES_PER_SHAPE]`, read.
+pub struct RunArgs {
+    /// The trained run's model.
+    pub model: Model,
+    /// The SYMSOL folder.
+    pub data: PathBuf,
+    /// Which split of it (test unless given).
+    pub split: Split,
+    /// Images per shape.
+    pub per_shape: usize,
+}
+
+/// Reads `RUN_DIR DATA_DIR [test|train] [IMAGES_PER_SHAPE]` for the example `name`, whose
+/// usage line says the count defaults to `default_per_shape`, and loads the run.
+pub fn run_args(name: &str, default_per_shape: usize) -> Result<RunArgs, Box<dyn Error>> {
+    let args: Vec<String> = std::env::args().skip(1).collect();
+    if args.len() < 2 {
+        return Err(
+            format!("usage: {name} RUN_DIR DATA_DIR [test|train] [IMAGES_PER_SHAPE ({default_per_shape})]").into()
+        );
+    }
+    let split: Split = args.get(2).map_or("test", String::as_str).parse()?;
+    let per_shape: usize = match args.get(3) {
+        Some(s) => s.parse().map_err(|e| format!("IMAGES_PER_SHAPE `{s}`: {e}"))?,
+        None => default_per_shape,
+    };
+    let (model, _) = Model::load(Path::new(&args[0]))?;
+    Ok(RunArgs { model, data: PathBuf::from(&args[1]), split, per_shape })
+}
+
+/// One image as `model`'s input `[1, 3, H, W]`, its channels planar as the loader writes them.
+pub fn image_tensor(model: &Model, image: &image::RgbImage) -> Result<Tensor, Box<dyn Error>> {
+    let (w, h) = image.dimensions();
+    let mut planar = vec![0f32; 3 * (w * h) as usize];
+    write_planar(image, &mut planar);
+    Ok(model.images_tensor(&planar, 1, h as usize, w as usize)?)
+}
