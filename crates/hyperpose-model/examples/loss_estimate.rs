@@ -11,7 +11,7 @@
 mod common;
 
 use hyperpose_data::{symsol, Shape};
-use hyperpose_model::{density::logsumexp, train::make_queries};
+use hyperpose_model::{density::logsumexp, predict::image_tensor, train::make_queries};
 use so3_grid::HopfGrid;
 use std::error::Error;
 
@@ -30,7 +30,7 @@ fn main() -> Result<(), Box<dyn Error>> {
         let (mut exact, mut n) = (0f64, 0u64);
         for ex in symsol::examples(&data, split, &[shape])?.take(per_shape) {
             let ex = ex?;
-            let image = common::image_tensor(&model, &ex.image)?;
+            let image = image_tensor(&model, &ex.image)?;
             let features = model.features(&image)?;
             let gt = so3_grid::to_row_major_f32(&ex.rotation);
             for (k, &q) in QUERIES.iter().enumerate() {

@@ -16,7 +16,7 @@
 mod common;
 
 use hyperpose_data::{symsol, Shape};
-use hyperpose_model::density::logsumexp;
+use hyperpose_model::{density::logsumexp, predict::image_tensor};
 use so3_grid::HopfGrid;
 use std::error::Error;
 
@@ -27,18 +27,20 @@ fn main() -> Result<(), Box<dyn Error>> {
         let (mut metric, mut balanced, mut rendered, mut lo, mut hi, mut n) = (0f64, 0f64, 0f64, 0f64, 0f64, 0u64);
         for ex in symsol::examples(&data, split, &[shape])?.take(per_shape) {
             let ex = ex?;
-            let image = common::image_tensor(&model, &ex.image)?;
-            let modes: Vec<f64> =
-                model.log_density_at(&image, &ex.equivalent, &grid)?.into_iter().map(f64::from).collect();
-            if modes.is_empty() {
+            let image = image_tensor(&model, &ex.image)?;
+            if ex.equivalent.is_empty() {
                 return Err(format!("a {} image has no annotated rotations", shape.name()).into());
             }
-            let k = modes.len() as f64;
-            metric += modes.iter().sum::<f64>() / k;
-            balanced += logsumexp(&modes.iter().map(|&m| m as f32).collect::<Vec<_>>()) - k.ln();
-            lo += modes.iter().copied().fold(f64::INFINITY, f64::min);
-            hi += modes.iter().copied().fold(f64::NEG_INFINITY, f64::max);
-            rendered += model.log_density_at(&image, &[ex.rotation], &grid)?[0] as f64;
+            // The rendering rotation last, so that the grid is normalised over once per image.
+            let mut at = ex.equivalent.clone();
+            at.push(ex.rotation);
+            let mut log_p = model.log_density_at(&image, &at, &grid)?;
+            rendered += log_p.pop().map_or(0.0, f64::from);
+            let k = log_p.len() as f64;
+            metric += log_p.iter().map(|&m| f64::from(m)).sum::<f64>() / k;
+            balanced += logsumexp(&log_p) - k.ln();
+            lo += log_p.iter().copied().fold(f32::INFINITY, f32::min) as f64;
+            hi += log_p.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
             n += 1;
         }
         if n == 0 {

@@ -8,10 +8,8 @@
 //! cargo run --release -p hyperpose-model --example mode_check -- RUN_DIR DATA_DIR SHAPE [IMAGES (50)]
 //! ```
 
-mod common;
-
 use hyperpose_data::{symsol, Shape, Split};
-use hyperpose_model::Model;
+use hyperpose_model::{predict::image_tensor, Model};
 use so3_grid::{geodesic_distance, HopfGrid};
 use std::error::Error;
 use std::path::Path;
@@ -36,7 +34,7 @@ fn main() -> Result<(), Box<dyn Error>> {
     let (mut seen, mut misses) = (0, 0);
     for (i, ex) in symsol::examples(Path::new(&args[1]), Split::Test, &[shape])?.take(limit).enumerate() {
         let ex = ex?;
-        let image = common::image_tensor(&model, &ex.image)?;
+        let image = image_tensor(&model, &ex.image)?;
         let logits = model.logits_at(&model.features(&image)?, &queries)?.swap_remove(0);
         let peak = logits.iter().enumerate().max_by(|a, b| a.1.total_cmp(b.1)).map_or(0, |(k, _)| k);
         let top = rotations[peak];

@@ -60,10 +60,16 @@ pub fn image_features(model: &Model, image: &image::RgbImage, size: usize) -> Re
         return Err(ModelError::Invalid(format!("image is empty ({}×{})", image.width(), image.height())));
     }
     let img = fit_image(image, None, size as u32);
-    let mut buf = vec![0f32; 3 * size * size];
-    hyperpose_data::loader::write_planar(&img, &mut buf);
-    let t = model.images_tensor(&buf, 1, size, size)?;
-    model.features(&t)
+    model.features(&image_tensor(model, &img)?)
+}
+
+/// One image as `model`'s input `[1, 3, H, W]` at its own size, its channels planar as the
+/// training loader writes them.
+pub fn image_tensor(model: &Model, image: &image::RgbImage) -> Result<Tensor> {
+    let (w, h) = (image.width() as usize, image.height() as usize);
+    let mut buf = vec![0f32; 3 * w * h];
+    hyperpose_data::loader::write_planar(image, &mut buf);
+    model.images_tensor(&buf, 1, h, w)
 }
 
 /// A grid level and its rotations as float32 rows.

@@ -1,10 +1,7 @@
-//! What the diagnostic examples share: their command line and one SYMSOL image as the model's
-//! input.
+//! What the diagnostic examples that read `RUN_DIR DATA_DIR [test|train] [IMAGES_PER_SHAPE]`
+//! share: their command line.
 
-#![allow(dead_code)] // each example uses its part
-
-use candle_core::Tensor;
-use hyperpose_data::{loader::write_planar, Split};
+use hyperpose_data::Split;
 use hyperpose_model::Model;
 use std::error::Error;
 use std::path::{Path, PathBuf};
@@ -37,12 +34,4 @@ pub fn run_args(name: &str, default_per_shape: usize) -> Result<RunArgs, Box<dyn
     };
     let (model, _) = Model::load(Path::new(&args[0]))?;
     Ok(RunArgs { model, data: PathBuf::from(&args[1]), split, per_shape })
-}
-
-/// One image as `model`'s input `[1, 3, H, W]`, its channels planar as the loader writes them.
-pub fn image_tensor(model: &Model, image: &image::RgbImage) -> Result<Tensor, Box<dyn Error>> {
-    let (w, h) = image.dimensions();
-    let mut planar = vec![0f32; 3 * (w * h) as usize];
-    write_planar(image, &mut planar);
-    Ok(model.images_tensor(&planar, 1, h as usize, w as usize)?)
 }
