@@ -403,7 +403,7 @@ const LINEAR_ROWS: usize = 512;
 /// transposes it into a strided copy of the 38 MB weight on one thread, and broadcasts the
 /// bias' gradient through a reduction; here the three gradients come out of gemms over
 /// blocks of `N` on rayon threads, in the weight's own layout, and `x` gets none when it is a
-/// constant.
+/// constant. The forward runs an AVX2 kernel on f32 where the CPU has one (`ops/skinny.rs`).
 pub fn linear(x: &Tensor, w: &Tensor, bias: &Tensor) -> CResult<Tensor> {
     let (b, f) = x.dims2()?;
     let (n, wf) = w.dims2()?;
@@ -428,15 +428,57 @@ struct LinearOp {
     n: usize,
 }
 
+/// The three inputs of [`LinearOp`]'s forward as f32 slices for its AVX2 kernel
+/// (`super::skinny`) where the values are f32 and the CPU has AVX2 and FMA; `None` otherwise
+/// (f64, other CPUs), which keeps `gemm`.
+#[allow(clippy::type_complexity)]
+fn avx2_f32<'a, T: WithDType>(a: &'a [T], b: &'a [T], c: &'a [T]) -> Option<(&'a [f32], &'a [f32], &'a [f32])> {
+    #[cfg(target_arch = "x86_64")]
+    if T::DTYPE == candle_core::DType::F32 && super::skinny::available() {
+        // SAFETY: T is f32 (its DTYPE says so), so the slices are f32 slices.
+        let f = |s: &'a [T]| unsafe { std::slice::from_raw_parts(s.as_ptr().cast::<f32>(), s.len()) };
+        return Some((f(a), f(b), f(c)));
+    }
+    let _ = (a, b, c);
+    None
+}
+
 impl LinearOp {
     fn forward<T: WithDType>(&self, x: &[T], w: &[T], bias: &[T]) -> Vec<T> {
         let (nb, f, n) = (self.b, self.f, self.n);
         let mut y = vec![T::from_f64(0.0); nb * n];
         let yp = SendPtr(y.as_mut_ptr());
+        #[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
+        let avx2 = avx2_f32(x, w, bias);
+        #[cfg(target_arch = "x86_64")]
+        let xt = avx2.map(|(x, _, _)| super::skinny::transpose_padded(x, nb, f));
         (0..n.div_ceil(LINEAR_ROWS)).into_par_iter().for_each(move |c| {
             let yp = yp;
             let n0 = c * LINEAR_ROWS;
             let len = LINEAR_ROWS.min(n - n0);
+            // The kernel sums in the order of `gemm`'s microkernel, which `gemm` uses for whole
+            // blocks of two or more images; for one image or a short last block it sums
+            // otherwise, so those keep `gemm` and training stays bit for bit what it was.
+            #[cfg(target_arch = "x86_64")]
+            if let (Some((_, w, bias)), Some((xt, nbp)), true) = (avx2, &xt, len == LINEAR_ROWS && nb >= 2) {
+                // SAFETY: `avx2_f32` checked AVX2/FMA; xt is f×nbp; w's rows n0..n0+len and
+                // bias[n0..n0+len] are in bounds, and y[:, n0..n0+len] (row stride n) is
+                // written by this task only.
+                unsafe {
+                    super::skinny::forward(
+                        xt,
+                        nb,
+                        *nbp,
+                        f,
+                        &w[n0 * f..(n0 + len) * f],
+                        len,
+                        yp.0.add(n0).cast::<f32>(),
+                        n,
+                        &bias[n0..n0 + len],
+                    )
+                };
+                return;
+            }
             // SAFETY: y[:, n0..n0+len] (row stride n) is written by this task only; x is
             // nb×f and w's rows n0..n0+len, read as wᵀ (k stride 1, column stride f).
             unsafe {
@@ -486,6 +528,13 @@ impl LinearOp {
             .map(|(c, (dw, db))| {
                 let n0 = c * LINEAR_ROWS;
                 let len = db.len();
+                for (j, d) in db.iter_mut().enumerate() {
+                    let mut s = zero;
+                    for r in 0..nb {
+                        s += dy[r * n + n0 + j];
+                    }
+                    *d = s;
+                }
                 // SAFETY: dw is len×f, every element written (not read: no accumulation);
                 // dyᵀ's rows n0..n0+len are dy's columns (row stride 1, column stride n); x
                 // is nb×f.
@@ -506,13 +555,6 @@ impl LinearOp {
                         one,
                     )
                 };
-                for (j, d) in db.iter_mut().enumerate() {
-                    let mut s = zero;
-                    for r in 0..nb {
-                        s += dy[r * n + n0 + j];
-                    }
-                    *d = s;
-                }
                 if !want_dx {
                     return Vec::new();
                 }

@@ -23,6 +23,8 @@ pub(crate) mod gemm;
 pub mod maxpool;
 pub mod mlp;
 pub mod profile;
+#[cfg(target_arch = "x86_64")]
+mod skinny;
 pub(crate) mod storage;
 
 /// Whether the fused CPU kernels apply to `t` under `kernels`.
