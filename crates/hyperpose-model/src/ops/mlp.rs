@@ -456,11 +456,12 @@ impl LinearOp {
             let yp = yp;
             let n0 = c * LINEAR_ROWS;
             let len = LINEAR_ROWS.min(n - n0);
-            // The kernel sums in the order of `gemm`'s microkernel, which `gemm` uses for whole
-            // blocks of two or more images; for one image or a short last block it sums
-            // otherwise, so those keep `gemm` and training stays bit for bit what it was.
+            // The kernel sums in the order of `gemm`'s microkernel, which `gemm` used for whole
+            // blocks of 3–17 images where it was compared (AVX2, F up to 512); for one image or
+            // a short last block it sums otherwise, so those keep `gemm`, and training stays
+            // bit for bit what it was (docs/performance.md).
             #[cfg(target_arch = "x86_64")]
-            if let (Some((_, w, bias)), Some((xt, nbp)), true) = (avx2, &xt, len == LINEAR_ROWS && nb >= 2) {
+            if let (Some((_, w, bias)), Some((xt, nbp)), true) = (avx2, &xt, len == LINEAR_ROWS && nb >= 3) {
                 // SAFETY: `avx2_f32` checked AVX2/FMA; xt is f×nbp; w's rows n0..n0+len and
                 // bias[n0..n0+len] are in bounds, and y[:, n0..n0+len] (row stride n) is
                 // written by this task only.
@@ -528,13 +529,6 @@ impl LinearOp {
             .map(|(c, (dw, db))| {
                 let n0 = c * LINEAR_ROWS;
                 let len = db.len();
-                for (j, d) in db.iter_mut().enumerate() {
-                    let mut s = zero;
-                    for r in 0..nb {
-                        s += dy[r * n + n0 + j];
-                    }
-                    *d = s;
-                }
                 // SAFETY: dw is len×f, every element written (not read: no accumulation);
                 // dyᵀ's rows n0..n0+len are dy's columns (row stride 1, column stride n); x
                 // is nb×f.
@@ -555,6 +549,13 @@ impl LinearOp {
                         one,
                     )
                 };
+                for (j, d) in db.iter_mut().enumerate() {
+                    let mut s = zero;
+                    for r in 0..nb {
+                        s += dy[r * n + n0 + j];
+                    }
+                    *d = s;
+                }
                 if !want_dx {
                     return Vec::new();
                 }

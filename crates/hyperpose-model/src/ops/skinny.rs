@@ -5,10 +5,10 @@
 //! output rows the packing costs about as much as the products. This kernel reads `w` where it
 //! lies: a tile of four weight rows by sixteen images keeps its eight accumulators in
 //! registers, the images across the lanes, and sums over `F` in order, one fused multiply-add
-//! at a time, as `gemm`'s microkernel does. On whole 512-row blocks of two or more images that
-//! is `gemm`'s result to the bit (one image and short blocks, which `gemm` sums in other
-//! orders, keep `gemm`), so training is byte-identical. On a 2-core AVX2 EPYC the forward went
-//! from 9.1 to 6.4 ms per training step (`hyperpose bench train-step --profile`;
+//! at a time, as `gemm`'s microkernel does. On whole 512-row blocks of three images or more
+//! that is `gemm`'s result to the bit (fewer images and short blocks, which `gemm` sums in
+//! other orders, keep `gemm`), so training is byte-identical. On a 2-core AVX2 EPYC the forward
+//! went from 9.1 to 6.4 ms per training step (`hyperpose bench train-step --profile`;
 //! docs/performance.md, "The hyper-layer's forward, and an AVX2 host"). The backward products
 //! stay on `gemm`: hand-written tiles for them were no faster there.
 //!
