@@ -428,19 +428,37 @@ struct LinearOp {
     n: usize,
 }
 
-/// The three inputs of [`LinearOp`]'s forward as f32 slices for its AVX2 kernel
-/// (`super::skinny`) where the values are f32 and the CPU has AVX2 and FMA; `None` otherwise
-/// (f64, other CPUs), which keeps `gemm`.
-#[allow(clippy::type_complexity)]
-fn avx2_f32<'a, T: WithDType>(a: &'a [T], b: &'a [T], c: &'a [T]) -> Option<(&'a [f32], &'a [f32], &'a [f32])> {
-    #[cfg(target_arch = "x86_64")]
-    if T::DTYPE == candle_core::DType::F32 && super::skinny::available() {
-        // SAFETY: T is f32 (its DTYPE says so), so the slices are f32 slices.
-        let f = |s: &'a [T]| unsafe { std::slice::from_raw_parts(s.as_ptr().cast::<f32>(), s.len()) };
-        return Some((f(a), f(b), f(c)));
+/// What [`LinearOp`]'s forward hands its AVX2 kernel (`super::skinny`): the images transposed
+/// and padded, and the weight and bias as f32.
+#[cfg(target_arch = "x86_64")]
+struct Avx2Forward<'a> {
+    xt: Vec<f32>,
+    nbp: usize,
+    w: &'a [f32],
+    bias: &'a [f32],
+}
+
+/// The AVX2 kernel's inputs where it applies: f32 values, a CPU with AVX2 and FMA, and three
+/// images or more. The kernel sums in the order of `gemm`'s microkernel, which `gemm` used for
+/// whole blocks of 3–17 images where it was compared (AVX2, F up to 512); for fewer images it
+/// sums otherwise, so those keep `gemm`, and training stays bit for bit what it was
+/// (docs/performance.md). `None` elsewhere (f64, other CPUs), which keeps `gemm` too.
+#[cfg(target_arch = "x86_64")]
+fn avx2_forward<'a, T: WithDType>(
+    x: &'a [T],
+    w: &'a [T],
+    bias: &'a [T],
+    nb: usize,
+    f: usize,
+) -> Option<Avx2Forward<'a>> {
+    if nb < 3 || T::DTYPE != candle_core::DType::F32 || !super::skinny::available() {
+        return None;
     }
-    let _ = (a, b, c);
-    None
+    // SAFETY: T is f32 (its DTYPE says so, checked above), so the slices are f32 slices.
+    let f32s = |s: &'a [T]| unsafe { std::slice::from_raw_parts(s.as_ptr().cast::<f32>(), s.len()) };
+    let (xt, nbp) = super::skinny::transpose_padded(f32s(x), nb, f);
+    let (w, bias) = (f32s(w), f32s(bias));
+    Some(Avx2Forward { xt, nbp, w, bias })
 }
 
 impl LinearOp {
@@ -448,34 +466,29 @@ impl LinearOp {
         let (nb, f, n) = (self.b, self.f, self.n);
         let mut y = vec![T::from_f64(0.0); nb * n];
         let yp = SendPtr(y.as_mut_ptr());
-        #[cfg_attr(not(target_arch = "x86_64"), allow(unused_variables))]
-        let avx2 = avx2_f32(x, w, bias);
         #[cfg(target_arch = "x86_64")]
-        let xt = avx2.map(|(x, _, _)| super::skinny::transpose_padded(x, nb, f));
+        let avx2 = avx2_forward(x, w, bias, nb, f);
         (0..n.div_ceil(LINEAR_ROWS)).into_par_iter().for_each(move |c| {
             let yp = yp;
             let n0 = c * LINEAR_ROWS;
             let len = LINEAR_ROWS.min(n - n0);
-            // The kernel sums in the order of `gemm`'s microkernel, which `gemm` used for whole
-            // blocks of 3–17 images where it was compared (AVX2, F up to 512); for one image or
-            // a short last block it sums otherwise, so those keep `gemm`, and training stays
-            // bit for bit what it was (docs/performance.md).
+            // A short last block keeps `gemm`, which sums it in another order (`avx2_forward`).
             #[cfg(target_arch = "x86_64")]
-            if let (Some((_, w, bias)), Some((xt, nbp)), true) = (avx2, &xt, len == LINEAR_ROWS && nb >= 3) {
-                // SAFETY: `avx2_f32` checked AVX2/FMA; xt is f×nbp; w's rows n0..n0+len and
-                // bias[n0..n0+len] are in bounds, and y[:, n0..n0+len] (row stride n) is
+            if let (Some(k), true) = (&avx2, len == LINEAR_ROWS) {
+                // SAFETY: `avx2_forward` checked AVX2/FMA; xt is f×nbp; w's rows n0..n0+len
+                // and bias[n0..n0+len] are in bounds, and y[:, n0..n0+len] (row stride n) is
                 // written by this task only.
                 unsafe {
                     super::skinny::forward(
-                        xt,
+                        &k.xt,
                         nb,
-                        *nbp,
+                        k.nbp,
                         f,
-                        &w[n0 * f..(n0 + len) * f],
+                        &k.w[n0 * f..(n0 + len) * f],
                         len,
                         yp.0.add(n0).cast::<f32>(),
                         n,
-                        &bias[n0..n0 + len],
+                        &k.bias[n0..n0 + len],
                     )
                 };
                 return;
