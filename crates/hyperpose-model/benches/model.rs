@@ -38,6 +38,7 @@ fn main() {
             size: 64,
             batch: 16,
             queries,
+            query_mode: hyperpose_model::QueryMode::Random,
             head: HeadConfig::Hyper { hidden: 256 },
             runs: 5,
             device: "cpu".into(),

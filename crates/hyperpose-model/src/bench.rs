@@ -7,7 +7,7 @@ use hyperpose_data::Batch;
 use so3_grid::HopfGrid;
 
 use crate::adam::{Adam, AdamConfig};
-use crate::config::{Kernels, ModelConfig, TrainConfig};
+use crate::config::{Kernels, ModelConfig, QueryMode, TrainConfig};
 use crate::error::{ModelError, Result};
 use crate::head::HeadConfig;
 use crate::model::Model;
@@ -41,6 +41,8 @@ pub struct TrainStepBench {
     pub batch: usize,
     /// Queries per image.
     pub queries: usize,
+    /// How the queries are drawn (`random` or `klein`; `grid` is timed as `random`).
+    pub query_mode: QueryMode,
     /// `hyper` or `ipdf`.
     pub head: HeadConfig,
     /// Timed steps (after one warm-up step).
@@ -66,6 +68,7 @@ fn bench_config(b: &TrainStepBench, kernels: Kernels) -> TrainConfig {
         batch_size: b.batch,
         image_size: b.size,
         queries: b.queries,
+        query_mode: if b.query_mode == QueryMode::Grid { QueryMode::Random } else { b.query_mode },
         iterations: 1_000_000,
         device: b.device.clone(),
         ..TrainConfig::default()
@@ -125,15 +128,10 @@ pub fn train_step_profile(b: &TrainStepBench, kernels: Kernels) -> Result<(Vec<f
     let batch = bench_batch(b);
     let mut step = |i: u64| -> Result<f64> {
         let s = Instant::now();
-        let queries = profile::time("phase.queries", || {
-            let mut v = Vec::with_capacity(batch.batch_size * cfg.queries);
-            for (k, gt) in batch.rotations.iter().enumerate() {
-                v.extend(crate::train::make_queries(cfg.seed, i, k, cfg.queries, gt, None));
-            }
-            v
-        });
+        let (queries, groups) =
+            profile::time("phase.queries", || crate::train::draw_queries(&cfg, i, &batch.rotations, None));
         let images = model.images_tensor(&batch.images, batch.batch_size, batch.height, batch.width)?;
-        let loss = model.loss(&images, &queries)?;
+        let loss = model.loss_klein(&images, &queries, groups, 1.0)?;
         std::hint::black_box(loss.to_scalar::<f32>()?);
         let grads = profile::time("phase.backward", || loss.backward())?;
         profile::time("phase.adam", || adam.step(&grads, cfg.lr_at(i)))?;
@@ -393,6 +391,7 @@ mod tests {
             size: 64,
             batch: 4,
             queries: 16,
+            query_mode: QueryMode::Random,
             head: HeadConfig::Hyper { hidden: 8 },
             runs: 1,
             device: "cpu".into(),

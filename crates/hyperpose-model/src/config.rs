@@ -110,6 +110,13 @@ pub enum QueryMode {
     Random,
     /// The Hopf grid whose size is nearest `queries` (log scale), randomly rotated per image.
     Grid,
+    /// `queries` uniform random rotations per image and step, all but the last one to four
+    /// drawn in Klein groups `{R, diag(1,−1,−1)R, diag(−1,1,−1)R, diag(−1,−1,1)R}`: each
+    /// query is still uniform, the four of a group lie a half-turn apart, and with a
+    /// positional encoding the generated MLP's first layer is computed once per group, a
+    /// quarter of its multiply-adds ([`crate::ops::klein`]). The ground truth and up to three
+    /// more queries stand alone ([`crate::train::make_klein_queries`]).
+    Klein,
 }
 
 /// Everything a training run needs besides the data path.
@@ -420,7 +427,7 @@ impl TrainConfig {
         }
         if let Some(m) = self.loss_queries {
             if self.query_mode == QueryMode::Grid {
-                return bad("loss_queries applies to query_mode = \"random\" only".into());
+                return bad("loss_queries applies to query_mode = \"random\" or \"klein\" only".into());
             }
             if m < self.queries {
                 return bad(format!("loss_queries must be at least queries ({}), got {m}", self.queries));
@@ -679,7 +686,10 @@ mod tests {
         let e = TrainConfig::from_toml("queries = 1024\nloss_queries = 512\n", p).unwrap_err().to_string();
         assert!(e.contains("l.toml") && e.contains("loss_queries must be at least queries (1024), got 512"), "{e}");
         let e = TrainConfig::from_toml("query_mode = \"grid\"\nloss_queries = 8192\n", p).unwrap_err().to_string();
-        assert!(e.contains("random\" only"), "{e}");
+        assert!(e.contains("\"random\" or \"klein\" only"), "{e}");
+        let klein = TrainConfig::from_toml("query_mode = \"klein\"\nqueries = 1024\nloss_queries = 4096\n", p).unwrap();
+        assert_eq!(klein.query_mode, QueryMode::Klein);
+        assert_eq!(TrainConfig::from_toml(&klein.to_toml(), p).unwrap(), klein);
     }
 
     #[test]

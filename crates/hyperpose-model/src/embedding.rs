@@ -10,6 +10,7 @@ use so3_fourier::{
 };
 
 use crate::error::{ModelError, Result};
+use crate::ops::klein::FeatureClass;
 use crate::params::{Init, ParamStore};
 
 /// Which positional-encoding form.
@@ -242,6 +243,19 @@ impl Embedding {
         }
     }
 
+    /// How each feature changes when two rows of the rotation change sign (the Klein groups of
+    /// [`crate::ops::klein`]): a positional encoding's cosines are even and its sines odd in
+    /// their entry's row. `None` for embeddings without that structure (Gaussian, Wigner-D,
+    /// SIREN, concatenations).
+    pub fn klein_classes(&self) -> Option<Vec<FeatureClass>> {
+        let Embedding::Positional(p) = self else { return None };
+        let sin_first = p.form == so3_fourier::PositionalForm::Ipdf;
+        let block = |sin: bool| {
+            (0..9u8).map(move |entry| if sin { FeatureClass::OddInRow(entry / 3) } else { FeatureClass::Even })
+        };
+        Some((0..p.frequencies).flat_map(|_| block(sin_first).chain(block(!sin_first))).collect())
+    }
+
     /// A CPU snapshot for the fast density path (SIREN weights copied out once).
     pub(crate) fn cpu_snapshot(&self) -> CResult<CpuEmbedding<'_>> {
         Ok(match self {
@@ -414,5 +428,34 @@ mod tests {
             let worst = fast.iter().zip(&want).map(|(a, b)| (a - b).abs()).fold(0f32, f32::max);
             assert!(worst < 2e-6, "{p:?}: worst difference {worst}");
         }
+    }
+
+    #[test]
+    fn klein_classes_say_how_features_change_when_rows_change_sign() {
+        use crate::ops::klein::KLEIN;
+        let rots: Vec<[f32; 9]> = so3_grid::uniform_rotations(9, 50).iter().map(so3_grid::to_row_major_f32).collect();
+        for p in [PositionalEncoding::paper(4), PositionalEncoding::ipdf(3)] {
+            let e = Embedding::Positional(p);
+            let classes = e.klein_classes().unwrap();
+            assert_eq!(classes.len(), p.dim());
+            assert_eq!(classes.iter().filter(|c| **c == FeatureClass::Even).count(), p.dim() / 2);
+            let base = e.embed(&rots, &[rots.len()], &Device::Cpu).unwrap().to_vec2::<f32>().unwrap();
+            for signs in KLEIN {
+                let flipped: Vec<[f32; 9]> =
+                    rots.iter().map(|r| std::array::from_fn(|i| r[i] * signs[i / 3] as f32)).collect();
+                let got = e.embed(&flipped, &[rots.len()], &Device::Cpu).unwrap().to_vec2::<f32>().unwrap();
+                for (b, g) in base.iter().zip(&got) {
+                    for ((x, y), c) in b.iter().zip(g).zip(&classes) {
+                        let s = match c {
+                            FeatureClass::Even => 1.0,
+                            FeatureClass::OddInRow(r) => signs[*r as usize] as f32,
+                        };
+                        assert!((y - s * x).abs() < 1e-6, "{p:?} {c:?}: {y} against {s}·{x}");
+                    }
+                }
+            }
+        }
+        let gaussian = Embedding::Fixed(Box::new(GaussianFourierFeatures::new(8, 1.0, 0)));
+        assert!(gaussian.klein_classes().is_none());
     }
 }

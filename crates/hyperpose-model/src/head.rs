@@ -146,6 +146,30 @@ impl GeneratedMlp {
         }
         self.logits(emb)
     }
+
+    /// Logits `[B, 4G + P]` of the Klein groups of `groups [B, G, E]` (the queries
+    /// `diag(KLEIN[k])·R_g` in the order of [`crate::ops::klein::klein_mlp_logits`]) followed by
+    /// the queries `plain [B, P, E]`, with the fused CPU ops; `None` where `kernels` does not
+    /// allow them, and the caller then embeds the groups' queries one by one.
+    pub fn logits_klein(
+        &self,
+        groups: &Tensor,
+        classes: &[crate::ops::klein::FeatureClass],
+        plain: &Tensor,
+        kernels: Kernels,
+    ) -> CResult<Option<Tensor>> {
+        let fused = [groups, plain, &self.w1].iter().all(|t| crate::ops::fused(kernels, t));
+        if !fused || groups.track_op() {
+            return Ok(None);
+        }
+        let rest = Tensor::cat(&[&self.b1, &self.w2, &self.b2], 1)?;
+        let structured = crate::ops::klein::klein_mlp_logits(&self.w1, &rest, groups, classes)?;
+        if plain.dim(1)? == 0 {
+            return Ok(Some(structured));
+        }
+        let alone = crate::ops::mlp::generated_mlp_logits(&self.w1, &rest, plain)?;
+        Ok(Some(Tensor::cat(&[&structured, &alone], 1)?))
+    }
 }
 
 /// A head, built from a [`HeadConfig`].
@@ -247,6 +271,24 @@ impl Head {
                 })
                 .collect(),
         ))
+    }
+
+    /// [`GeneratedMlp::logits_klein`] of the image features `[B, F]` for the hypernetwork head
+    /// with the fused CPU ops; `None` for the IPDF head or where the fused ops do not apply.
+    pub fn logits_klein(
+        &self,
+        features: &Tensor,
+        groups: &Tensor,
+        classes: &[crate::ops::klein::FeatureClass],
+        plain: &Tensor,
+    ) -> CResult<Option<Tensor>> {
+        if !self.is_hyper() || !crate::ops::fused(self.kernels, features) {
+            return Ok(None);
+        }
+        match self.generate(features)? {
+            Some(mlp) => mlp.logits_klein(groups, classes, plain, self.kernels),
+            None => Ok(None),
+        }
     }
 
     /// Whether this is the hypernetwork head.

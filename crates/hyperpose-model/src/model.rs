@@ -12,6 +12,7 @@ use crate::density::{logsumexp, mlp_logits, CpuMlp};
 use crate::embedding::Embedding;
 use crate::error::{ModelError, Result};
 use crate::head::Head;
+use crate::ops::klein::GROUP;
 use crate::params::ParamStore;
 use crate::resnet::{load_torchvision, BatchNorm2d, ResNet};
 
@@ -172,11 +173,63 @@ impl Model {
     /// `N/π²`, so once the model is sharp its gradient fades at a density the data would still
     /// support ([`crate::TrainConfig::loss_queries`]). `k = 1` is [`Model::loss`], bit for bit.
     pub fn loss_weighted(&self, images: &Tensor, queries: &[[f32; 9]], negative_weight: f64) -> Result<Tensor> {
+        self.loss_klein(images, queries, 0, negative_weight)
+    }
+
+    /// Logits `[B, Q]` as [`Model::logits`], where each image's first `4·groups` queries are
+    /// Klein groups: query `4g + k` is `diag(KLEIN[k])` times query `4g` (two of its rows
+    /// negated, [`crate::ops::klein`]), as [`crate::train::make_klein_queries`] draws them.
+    /// The hypernetwork head on the CPU with a positional encoding then embeds one query per
+    /// group and computes the generated MLP's first layer once per group; everywhere else the
+    /// queries are embedded one by one, with the same values.
+    pub fn logits_klein(&self, features: &Tensor, queries: &[[f32; 9]], groups: usize) -> Result<Tensor> {
+        let b = features.dim(0)?;
+        if b == 0 || queries.len() % b != 0 || queries.len() / b < GROUP * groups {
+            return Err(ModelError::Invalid(format!(
+                "{} queries for {b} images in {groups} Klein groups each",
+                queries.len()
+            )));
+        }
+        let q = queries.len() / b;
+        let classes = self.embedding.klein_classes();
+        let (Some(classes), true) = (classes, groups > 0) else { return self.logits(features, queries) };
+        let plain = q - GROUP * groups;
+        let (base, alone): (Vec<[f32; 9]>, Vec<[f32; 9]>) = {
+            let mut base = Vec::with_capacity(b * groups);
+            let mut alone = Vec::with_capacity(b * plain);
+            for image in queries.chunks_exact(q) {
+                base.extend(image[..GROUP * groups].iter().step_by(GROUP));
+                alone.extend_from_slice(&image[GROUP * groups..]);
+            }
+            (base, alone)
+        };
+        let embedded = crate::ops::profile::time("phase.embedding", || -> candle_core::Result<_> {
+            Ok((self.embed(&base, &[b, groups])?, self.embed(&alone, &[b, plain])?))
+        })?;
+        let _g = crate::ops::profile::scope("phase.head_forward");
+        match self.head.logits_klein(features, &embedded.0, &classes, &embedded.1)? {
+            Some(logits) => Ok(logits),
+            None => {
+                drop(_g);
+                self.logits(features, queries)
+            }
+        }
+    }
+
+    /// [`Model::loss_weighted`] on queries whose first `4·groups` per image are Klein groups
+    /// ([`Model::logits_klein`]); the last query is the ground truth.
+    pub fn loss_klein(
+        &self,
+        images: &Tensor,
+        queries: &[[f32; 9]],
+        groups: usize,
+        negative_weight: f64,
+    ) -> Result<Tensor> {
         if !(negative_weight.is_finite() && negative_weight > 0.0) {
             return Err(ModelError::Invalid(format!("negative_weight must be positive, got {negative_weight}")));
         }
         let f = crate::ops::profile::time("phase.trunk_forward", || self.features_t(images, true))?;
-        let logits = self.logits(&f, queries)?;
+        let logits = self.logits_klein(&f, queries, groups)?;
         let _g = crate::ops::profile::scope("phase.loss");
         let q = logits.dim(1)?;
         let logits = if negative_weight == 1.0 {

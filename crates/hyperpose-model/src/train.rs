@@ -51,6 +51,7 @@ use crate::checkpoint::{
 use crate::config::{DataFormat, QueryMode, TrainConfig};
 use crate::error::{ModelError, Result};
 use crate::model::Model;
+use crate::ops::klein::{GROUP, KLEIN};
 use crate::ops::profile;
 use crate::params::read_safetensors;
 
@@ -215,6 +216,55 @@ pub fn make_queries(
     out
 }
 
+/// A step's queries for the images whose ground truths are `rotations`, image after image, as
+/// `cfg.query_mode` says (`grid` is the rotated grid of [`QueryMode::Grid`]), and the number
+/// of Klein groups each image's queries begin with ([`Model::loss_klein`]).
+pub fn draw_queries(
+    cfg: &TrainConfig,
+    step: u64,
+    rotations: &[[f32; 9]],
+    grid: Option<&[Rotation3<f64>]>,
+) -> (Vec<[f32; 9]>, usize) {
+    let q = grid.map_or(cfg.queries, <[_]>::len);
+    let mut queries = Vec::with_capacity(rotations.len() * q);
+    for (b, gt) in rotations.iter().enumerate() {
+        match cfg.query_mode {
+            QueryMode::Klein => queries.extend(make_klein_queries(cfg.seed, step, b, q, gt)),
+            _ => queries.extend(make_queries(cfg.seed, step, b, q, gt, grid)),
+        }
+    }
+    let groups = if cfg.query_mode == QueryMode::Klein { klein_groups(q) } else { 0 };
+    (queries, groups)
+}
+
+/// Klein groups among `q` queries in [`QueryMode::Klein`]: as many as fit before the ground
+/// truth, which stands alone with zero to three more queries.
+pub fn klein_groups(q: usize) -> usize {
+    q.saturating_sub(1) / GROUP
+}
+
+/// The queries of one image in [`QueryMode::Klein`]: [`klein_groups`]`(q)` groups of four,
+/// query `4g + k` being `diag(KLEIN[k])·R_g` for a uniform random `R_g`, then the remaining
+/// uniform random queries, the last of them the ground truth (set to exactly `gt`). As in
+/// [`make_queries`], every drawn rotation is right-multiplied by `Q_lastᵀ R_gt`, which keeps
+/// them uniform and keeps the groups' structure (the rows are negated on the left).
+pub fn make_klein_queries(seed: u64, step: u64, b: usize, q: usize, gt: &[f32; 9]) -> Vec<[f32; 9]> {
+    let mut rng = ChaCha8Rng::seed_from_u64(query_seed(seed, step, b));
+    let groups = klein_groups(q);
+    let drawn: Vec<Rotation3<f64>> = (0..q - 3 * groups).map(|_| so3_grid::uniform_rotation(&mut rng)).collect();
+    let r_gt = rotation_from_f32(gt);
+    let t = drawn.last().expect("at least one query").inverse() * r_gt;
+    let mut out = Vec::with_capacity(q);
+    for r in &drawn[..groups] {
+        let base = so3_grid::to_row_major_f32(&(r * t));
+        // Negating rows is exact in f32, so the four queries are exactly one group.
+        out.extend(KLEIN.iter().map(|signs| std::array::from_fn(|i| base[i] * signs[i / 3] as f32)));
+    }
+    out.extend(drawn[groups..].iter().map(|r| so3_grid::to_row_major_f32(&(r * t))));
+    *out.last_mut().expect("non-empty") = *gt;
+    out
+}
+
 fn data_source(cfg: &TrainConfig) -> Result<DataSource> {
     let shapes = cfg
         .shapes
@@ -309,7 +359,7 @@ impl Trainer {
         let mut adam = Adam::new(model.params().trainable(), AdamConfig::default())?;
         adam.set_lr_scale("head.", cfg.head_lr_scale);
         let grid = match cfg.query_mode {
-            QueryMode::Random => None,
+            QueryMode::Random | QueryMode::Klein => None,
             QueryMode::Grid => {
                 Some(HopfGrid::from_size(cfg.queries).map_err(|e| ModelError::Invalid(e.to_string()))?.rotations())
             }
@@ -370,17 +420,13 @@ impl Trainer {
 
     /// One iteration on `batch`; returns the loss (before the update).
     pub fn train_step(&mut self, batch: &Batch) -> Result<f64> {
-        let q = self.grid.as_ref().map_or(self.cfg.queries, Vec::len);
-        let queries = profile::time("step.queries", || {
-            let mut queries = Vec::with_capacity(batch.batch_size * q);
-            for (b, gt) in batch.rotations.iter().enumerate() {
-                queries.extend(make_queries(self.cfg.seed, self.step, b, q, gt, self.grid.as_deref()));
-            }
-            queries
+        let (queries, groups) = profile::time("step.queries", || {
+            draw_queries(&self.cfg, self.step, &batch.rotations, self.grid.as_deref())
         });
         let images = self.model.images_tensor(&batch.images, batch.batch_size, batch.height, batch.width)?;
-        let loss =
-            profile::time("step.forward", || self.model.loss_weighted(&images, &queries, self.cfg.negative_weight()))?;
+        let loss = profile::time("step.forward", || {
+            self.model.loss_klein(&images, &queries, groups, self.cfg.negative_weight())
+        })?;
         let value = loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
         let iteration = self.step + 1;
         if !value.is_finite() {

@@ -39,6 +39,7 @@ fn shipped_configs_parse_with_the_papers_settings() {
     assert_eq!(lite.in_plane_rotation, InPlaneRotation::Uniform { max_deg: 60.0 });
     assert_eq!(lite.mirror, hyperpose_data::augment::Mirror::Light);
     assert_eq!(lite.model.head, HeadConfig::Hyper { hidden: 512 }, "the generated MLP at twice the paper's width");
+    assert_eq!(lite.query_mode, hyperpose_model::QueryMode::Klein, "the queries in Klein groups");
     // The paper's recipes train on the images as stored.
     for paper in ["symsol1-paper.toml", "symsol2-paper.toml", "pascal3d-paper.toml"] {
         assert_eq!(config(paper).in_plane_rotation, InPlaneRotation::None, "{paper}");

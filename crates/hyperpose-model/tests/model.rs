@@ -272,6 +272,96 @@ fn siren_head_gradients_match_on_the_fused_op() {
     }
 }
 
+/// Klein-group queries ([`hyperpose_model::train::make_klein_queries`]): each group is one
+/// rotation with two rows negated three ways, the ground truth is the last query, and the
+/// model's Klein path (the first layer once per group) gives the logits and every head
+/// gradient of the same queries embedded one by one, with the fused kernels and with candle's.
+#[test]
+fn klein_queries_give_the_logits_and_gradients_of_the_queries_one_by_one() {
+    use hyperpose_model::ops::klein::{GROUP, KLEIN};
+    use hyperpose_model::train::{klein_groups, make_klein_queries};
+    let gts: Vec<[f32; 9]> = so3_grid::uniform_rotations(8, 3).iter().map(so3_grid::to_row_major_f32).collect();
+    let q = 203;
+    let groups = klein_groups(q);
+    assert_eq!(groups, 50);
+    let queries: Vec<[f32; 9]> =
+        gts.iter().enumerate().flat_map(|(b, gt)| make_klein_queries(4, 9, b, q, gt)).collect();
+    assert_eq!(queries.len(), 3 * q);
+    for (image, gt) in queries.chunks_exact(q).zip(&gts) {
+        assert_eq!(image.last(), Some(gt));
+        for group in image[..GROUP * groups].chunks_exact(GROUP) {
+            for (r, signs) in group.iter().zip(KLEIN) {
+                let want: [f32; 9] = std::array::from_fn(|i| group[0][i] * signs[i / 3] as f32);
+                assert_eq!(*r, want);
+            }
+        }
+        for r in image {
+            let m = nalgebra::Matrix3::from_row_slice(&r.map(|v| v as f64));
+            assert!(
+                (m.determinant() - 1.0).abs() < 1e-5
+                    && (m * m.transpose() - nalgebra::Matrix3::identity()).norm() < 1e-5
+            );
+        }
+    }
+    // Uniform queries average to the zero matrix; 600 of them within ±4σ (σ = 1/√(3·600)).
+    let mean: Vec<f64> =
+        (0..9).map(|i| queries.iter().map(|r| r[i] as f64).sum::<f64>() / queries.len() as f64).collect();
+    assert!(mean.iter().all(|m| m.abs() < 4.0 / (3.0 * 600.0f64).sqrt()), "mean query {mean:?}");
+
+    let features = Tensor::from_vec(
+        (0..3 * 512).map(|i| (i * 37 % 101) as f64 / 50.0 - 1.0).collect::<Vec<f64>>(),
+        (3, 512),
+        &Device::Cpu,
+    )
+    .unwrap();
+    let run = |kernels: hyperpose_model::Kernels, groups: usize| {
+        let cfg = ModelConfig {
+            kernels,
+            precision: hyperpose_model::Precision::F64,
+            ..small(HeadConfig::Hyper { hidden: 24 }, EmbeddingConfig::default())
+        };
+        let model = Model::new(&cfg, &Device::Cpu, 6).unwrap();
+        let l = model.logits_klein(&features, &queries, groups).unwrap();
+        let logits: Vec<f64> = l.flatten_all().unwrap().to_vec1().unwrap();
+        let w: Vec<f64> = (0..3 * q).map(|i| ((i * 7 % 31) as f64 / 15.0) - 1.0).collect();
+        let g =
+            (l * Tensor::from_vec(w, (3, q), &Device::Cpu).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
+        let grads: Vec<Vec<f64>> = model
+            .params()
+            .iter()
+            .filter(|(n, _)| n.starts_with("head."))
+            .map(|(_, p)| g.get(p.var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap())
+            .collect();
+        (logits, grads)
+    };
+    let rel = |a: &[f64], b: &[f64]| {
+        let scale = b.iter().fold(1e-12f64, |m, v| m.max(v.abs()));
+        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f64, f64::max) / scale
+    };
+    // Groups only, no lone query after them (scoring rather than training).
+    let cfg = ModelConfig {
+        precision: hyperpose_model::Precision::F64,
+        ..small(HeadConfig::Hyper { hidden: 24 }, EmbeddingConfig::default())
+    };
+    let model = Model::new(&cfg, &Device::Cpu, 6).unwrap();
+    let only_groups: Vec<[f32; 9]> =
+        queries.chunks_exact(q).flat_map(|image| image[..GROUP * groups].to_vec()).collect();
+    let k: Vec<f64> =
+        model.logits_klein(&features, &only_groups, groups).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    let p: Vec<f64> = model.logits(&features, &only_groups).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+    assert_eq!(k.len(), 3 * GROUP * groups);
+    assert!(rel(&k, &p) < 1e-12, "groups only: logits differ by {:e}", rel(&k, &p));
+    let (lp, gp) = run(hyperpose_model::Kernels::Fused, 0);
+    for (kernels, name) in [(hyperpose_model::Kernels::Fused, "fused"), (hyperpose_model::Kernels::Candle, "candle")] {
+        let (lk, gk) = run(kernels, groups);
+        assert!(rel(&lk, &lp) < 1e-12, "{name}: logits differ by {:e}", rel(&lk, &lp));
+        assert!(gk.len() >= 4);
+        for (k, p) in gk.iter().zip(&gp) {
+            assert!(rel(k, p) < 1e-10, "{name}: a head gradient differs by {:e}", rel(k, p));
+        }
+    }
+}
+
 /// The IPDF head trains on the fused dense op: the same logits and the same gradient for
 /// every head parameter as candle's ops.
 #[test]

@@ -379,3 +379,125 @@ fn dense_matches_candle_and_finite_differences() {
     let err = dense(&x, w.as_tensor(), &Tensor::zeros((1, 5), DType::F32, &dev).unwrap(), true).unwrap_err();
     assert!(err.to_string().contains("do not fit"), "{err}");
 }
+
+/// The Klein op ([`hyperpose_model::ops::klein`]) against the plain op's candle reference on
+/// the four queries of each group embedded one by one: features of class `c` multiplied by
+/// their sign under each of the group's rotations.
+mod klein {
+    use super::*;
+    use hyperpose_model::ops::klein::{klein_mlp_logits, FeatureClass, GROUP, KLEIN};
+
+    /// Classes spread over the features out of order; `skip` leaves classes out (empty blocks).
+    fn classes(e: usize, skip: &[usize]) -> Vec<FeatureClass> {
+        let all = [FeatureClass::Even, FeatureClass::OddInRow(0), FeatureClass::OddInRow(1), FeatureClass::OddInRow(2)];
+        let allowed: Vec<FeatureClass> = (0..4).filter(|c| !skip.contains(c)).map(|c| all[c]).collect();
+        (0..e).map(|i| allowed[(i * 7 + i / 3) % allowed.len()]).collect()
+    }
+
+    /// `[B, 4G, E]`: each group's four queries, from the groups' `[B, G, E]`.
+    fn expand(emb: &Tensor, classes: &[FeatureClass]) -> Tensor {
+        let (b, g, e) = emb.dims3().unwrap();
+        let base = flat(emb);
+        let mut out = Vec::with_capacity(b * g * GROUP * e);
+        for row in base.chunks_exact(e) {
+            for signs in KLEIN {
+                out.extend(row.iter().zip(classes).map(|(&v, c)| match c {
+                    FeatureClass::Even => v,
+                    FeatureClass::OddInRow(r) => v * signs[*r as usize],
+                }));
+            }
+        }
+        Tensor::from_vec(out, (b, GROUP * g, e), &Device::Cpu).unwrap().to_dtype(emb.dtype()).unwrap()
+    }
+
+    /// (B, G, E, H, left-out classes): G below, at and off a multiple of the 64-group chunk.
+    const CASES: [(usize, usize, usize, usize, &[usize]); 6] = [
+        (1, 1, 4, 1, &[]),
+        (2, 3, 9, 17, &[]),
+        (3, 64, 36, 32, &[]),
+        (2, 71, 72, 40, &[]),
+        (2, 129, 12, 16, &[1, 3]),
+        (1, 5, 6, 8, &[0]),
+    ];
+
+    fn grads(
+        w1: &Tensor,
+        rest: &Tensor,
+        c: &Tensor,
+        f: impl Fn(&Tensor, &Tensor) -> Tensor,
+    ) -> (Vec<f64>, Vec<f64>, Vec<f64>) {
+        let w1 = Var::from_tensor(w1).unwrap();
+        let rest = Var::from_tensor(rest).unwrap();
+        let l = f(w1.as_tensor(), rest.as_tensor());
+        let g = (&l * c).unwrap().sum_all().unwrap().backward().unwrap();
+        (flat(&l), flat(g.get(w1.as_tensor()).unwrap()), flat(g.get(rest.as_tensor()).unwrap()))
+    }
+
+    #[test]
+    fn values_and_gradients_match_the_queries_embedded_one_by_one() {
+        for dtype in [DType::F64, DType::F32] {
+            let tol = if dtype == DType::F64 { 1e-12 } else { 2e-5 };
+            for (i, &(b, g, e, h, skip)) in CASES.iter().enumerate() {
+                let cls = classes(e, skip);
+                let base = case(b, GROUP * g, e, h, dtype, 5000 + 10 * i as u64);
+                let emb = base.emb.narrow(1, 0, g).unwrap();
+                let expanded = expand(&emb, &cls);
+                let (lk, w1k, rk) =
+                    grads(&base.w1, &base.rest, &base.c, |w1, rest| klein_mlp_logits(w1, rest, &emb, &cls).unwrap());
+                let (lr, w1r, rr) = grads(&base.w1, &base.rest, &base.c, |w1, rest| reference(w1, rest, &expanded, h));
+                let errs = [rel_err(&lk, &lr, 1e-3), rel_err(&w1k, &w1r, 1e-3), rel_err(&rk, &rr, 1e-3)];
+                assert!(
+                    errs.iter().all(|&x| x < tol),
+                    "{dtype:?} B={b} G={g} E={e} H={h} without {skip:?}: logits, dW1, d[b1|w2|b2] errors {errs:?}"
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn gradients_match_finite_differences_f64() {
+        let (b, g, e, h) = (2, 70, 12, 8);
+        let cls = classes(e, &[]);
+        let c = case(b, GROUP * g, e, h, DType::F64, 777);
+        let emb = c.emb.narrow(1, 0, g).unwrap();
+        let loss = |w1: &Tensor, rest: &Tensor| -> f64 {
+            let l = klein_mlp_logits(w1, rest, &emb, &cls).unwrap();
+            (l * &c.c).unwrap().sum_all().unwrap().to_scalar::<f64>().unwrap()
+        };
+        let (_, dw1, drest) = grads(&c.w1, &c.rest, &c.c, |w1, rest| klein_mlp_logits(w1, rest, &emb, &cls).unwrap());
+        for (which, base, analytic) in [("w1", flat(&c.w1), dw1), ("rest", flat(&c.rest), drest)] {
+            let shape = if which == "w1" { c.w1.shape().clone() } else { c.rest.shape().clone() };
+            for k in (0..base.len()).step_by((base.len() / 48).max(1)) {
+                let at = |d: f64| {
+                    let mut v = base.clone();
+                    v[k] += d;
+                    let t = Tensor::from_vec(v, &shape, &Device::Cpu).unwrap();
+                    if which == "w1" {
+                        loss(&t, &c.rest)
+                    } else {
+                        loss(&c.w1, &t)
+                    }
+                };
+                let fd = (at(1e-6) - at(-1e-6)) / 2e-6;
+                assert!(
+                    (fd - analytic[k]).abs() < 1e-6 * (1.0 + fd.abs()),
+                    "d{which}[{k}]: analytic {} vs finite difference {fd}",
+                    analytic[k]
+                );
+            }
+        }
+    }
+
+    #[test]
+    fn rejects_bad_shapes_and_classes() {
+        let c = case(2, 8, 6, 4, DType::F32, 9);
+        let emb = c.emb.narrow(1, 0, 2).unwrap();
+        let err = klein_mlp_logits(&c.w1, &c.rest, &emb, &classes(5, &[])).unwrap_err().to_string();
+        assert!(err.contains("5 feature classes"), "{err}");
+        let bad_row = vec![FeatureClass::OddInRow(3); 6];
+        let err = klein_mlp_logits(&c.w1, &c.rest, &emb, &bad_row).unwrap_err().to_string();
+        assert!(err.contains("not 3"), "{err}");
+        let one_image = emb.narrow(0, 0, 1).unwrap();
+        assert!(klein_mlp_logits(&c.w1, &c.rest, &one_image, &classes(6, &[])).is_err());
+    }
+}

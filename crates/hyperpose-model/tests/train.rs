@@ -113,11 +113,30 @@ fn fits_the_repeated_batch(cfg: TrainConfig) {
 
 #[test]
 fn resume_equals_uninterrupted_run() {
-    let (a, b) = (tmp("straight"), tmp("resumed"));
     let mut cfg = tiny(6);
     cfg.batch_size = 2;
     cfg.queries = 16;
     cfg.checkpoint_every = 2;
+    resume_equals_uninterrupted(cfg, "random");
+}
+
+/// Klein-group queries (`query_mode = "klein"`, the fused path that computes the first layer
+/// once per group) through the trainer: the repeated batch is fitted, and a resumed run equals
+/// the uninterrupted one.
+#[test]
+fn klein_queries_fit_the_repeated_batch_and_resume_exactly() {
+    let mut cfg = tiny(1000);
+    cfg.query_mode = hyperpose_model::QueryMode::Klein;
+    fits_the_repeated_batch(cfg.clone());
+    cfg.iterations = 6;
+    cfg.batch_size = 2;
+    cfg.queries = 16;
+    cfg.checkpoint_every = 2;
+    resume_equals_uninterrupted(cfg, "klein");
+}
+
+fn resume_equals_uninterrupted(cfg: TrainConfig, name: &str) {
+    let (a, b) = (tmp(&format!("straight-{name}")), tmp(&format!("resumed-{name}")));
     let full = train(cfg.clone(), &a, &TrainOptions::default()).unwrap();
     let part = train(cfg.clone(), &b, &TrainOptions { stop_after: Some(3), ..TrainOptions::default() }).unwrap();
     assert_eq!(part.step, 3);

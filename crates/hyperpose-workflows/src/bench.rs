@@ -6,7 +6,7 @@ use anyhow::Result;
 use hyperpose_model::bench::{
     density, median, parity, predictor_density, train_step_kernels, train_step_profile, TrainStepBench,
 };
-use hyperpose_model::Kernels;
+use hyperpose_model::{Kernels, QueryMode};
 use serde_json::{json, Value};
 use std::path::Path;
 
@@ -32,6 +32,9 @@ pub struct StepSpec {
     pub hidden: Option<usize>,
     /// `cpu` or `cuda`.
     pub device: String,
+    /// How a step draws its queries: `random` or `klein` (the training config's
+    /// `query_mode`).
+    pub query_mode: String,
 }
 
 impl StepSpec {
@@ -47,6 +50,11 @@ impl StepSpec {
             size: self.size,
             batch: self.batch,
             queries: self.queries,
+            query_mode: match self.query_mode.as_str() {
+                "random" => QueryMode::Random,
+                "klein" => QueryMode::Klein,
+                other => anyhow::bail!("--query-mode {other}: expected random or klein"),
+            },
             head,
             runs,
             device: self.device.clone(),
@@ -62,6 +70,7 @@ impl StepSpec {
             "size": self.size,
             "batch": self.batch,
             "queries": self.queries,
+            "query_mode": self.query_mode,
             "head": self.head,
         })
     }

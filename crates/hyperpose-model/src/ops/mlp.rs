@@ -115,7 +115,9 @@ unsafe fn epilogue_avx2<T: WithDType>(pre: &[T], b1: &[T], w2: &[T], b2: T, out:
     epilogue_generic(pre, b1, w2, b2, out, mask)
 }
 
-fn epilogue<T: WithDType>(pre: &[T], b1: &[T], w2: &[T], b2: T, out: &mut [T], mask: &mut [u8]) {
+/// Bias + ReLU + dot of each row of `pre` with the widest kernel the CPU has (also the Klein
+/// op's, `ops/klein.rs`).
+pub(super) fn epilogue<T: WithDType>(pre: &[T], b1: &[T], w2: &[T], b2: T, out: &mut [T], mask: &mut [u8]) {
     #[cfg(target_arch = "x86_64")]
     {
         if is_x86_feature_detected!("avx512f") {
@@ -236,36 +238,7 @@ impl GeneratedMlpOp {
                 },
             )
             .collect();
-        let mut dw1 = vec![zero; nb * e * h];
-        let mut drest = vec![zero; nb * (2 * h + 1)];
-        dw1.par_chunks_mut(e * h).zip(drest.par_chunks_mut(2 * h + 1)).enumerate().for_each(|(b, (dw1, dr))| {
-            let mut a = partial[b * groups].clone();
-            for p in &partial[b * groups + 1..(b + 1) * groups] {
-                a.iter_mut().zip(p).for_each(|(x, &y)| *x += y);
-            }
-            let w1 = &w1[b * e * h..(b + 1) * e * h];
-            let r = &rest[b * (2 * h + 1)..(b + 1) * (2 * h + 1)];
-            let (b1, w2) = (&r[..h], &r[h..2 * h]);
-            let (db1, rem) = dr.split_at_mut(h);
-            let (dw2, db2) = rem.split_at_mut(h);
-            let last = &a[e * h..];
-            for j in 0..h {
-                db1[j] = w2[j] * last[j];
-                dw2[j] = b1[j] * last[j];
-            }
-            for ((dr, ar), wr) in dw1.chunks_exact_mut(h).zip(a.chunks_exact(h)).zip(w1.chunks_exact(h)) {
-                for j in 0..h {
-                    dr[j] = w2[j] * ar[j];
-                    dw2[j] += wr[j] * ar[j];
-                }
-            }
-            let mut s = zero;
-            for &v in &g[b * q..(b + 1) * q] {
-                s += v;
-            }
-            db2[0] = s;
-        });
-        (dw1, drest)
+        gradients_from_a(&partial, groups, w1, rest, g, (nb, q, e, h), &|i| i)
     }
 
     /// Gradient of a tracked embedding (`[B·Q·E]`): per chunk, `G = g ⊙ M ⊙ w2` (`[n×H]`) and
@@ -312,6 +285,55 @@ impl GeneratedMlpOp {
         });
         demb
     }
+}
+
+/// The gradients of `w1` (`[B·E·H]`) and `rest` (`[B·(2H+1)]`) from each image's `A` (the sum
+/// of its `tasks` partial `[(E+1)×H]` matrices in `partial`, image after image; row `i < E`
+/// belongs to feature `feature(i)`, row `E` is the bias row) and the logits' gradient `g`
+/// (`[B·Q]`), as the module's docs derive them. Shared by the Klein op, whose rows are in
+/// class order.
+pub(super) fn gradients_from_a<T: WithDType>(
+    partial: &[Vec<T>],
+    tasks: usize,
+    w1: &[T],
+    rest: &[T],
+    g: &[T],
+    (nb, q, e, h): (usize, usize, usize, usize),
+    feature: &(dyn Fn(usize) -> usize + Sync),
+) -> (Vec<T>, Vec<T>) {
+    let zero = T::from_f64(0.0);
+    let mut dw1 = vec![zero; nb * e * h];
+    let mut drest = vec![zero; nb * (2 * h + 1)];
+    dw1.par_chunks_mut(e * h).zip(drest.par_chunks_mut(2 * h + 1)).enumerate().for_each(|(b, (dw1, dr))| {
+        let mut a = partial[b * tasks].clone();
+        for p in &partial[b * tasks + 1..(b + 1) * tasks] {
+            a.iter_mut().zip(p).for_each(|(x, &y)| *x += y);
+        }
+        let w1 = &w1[b * e * h..(b + 1) * e * h];
+        let r = &rest[b * (2 * h + 1)..(b + 1) * (2 * h + 1)];
+        let (b1, w2) = (&r[..h], &r[h..2 * h]);
+        let (db1, rem) = dr.split_at_mut(h);
+        let (dw2, db2) = rem.split_at_mut(h);
+        let last = &a[e * h..];
+        for j in 0..h {
+            db1[j] = w2[j] * last[j];
+            dw2[j] = b1[j] * last[j];
+        }
+        for (i, ar) in a.chunks_exact(h).take(e).enumerate() {
+            let f = feature(i);
+            let (dr, wr) = (&mut dw1[f * h..(f + 1) * h], &w1[f * h..(f + 1) * h]);
+            for j in 0..h {
+                dr[j] = w2[j] * ar[j];
+                dw2[j] += wr[j] * ar[j];
+            }
+        }
+        let mut s = zero;
+        for &v in &g[b * q..(b + 1) * q] {
+            s += v;
+        }
+        db2[0] = s;
+    });
+    (dw1, drest)
 }
 
 impl super::Forward3 for GeneratedMlpOp {

@@ -20,6 +20,7 @@ pub mod bn;
 pub mod conv;
 pub mod dense;
 pub(crate) mod gemm;
+pub mod klein;
 pub mod maxpool;
 pub mod mlp;
 pub mod profile;

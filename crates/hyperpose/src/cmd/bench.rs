@@ -35,7 +35,7 @@ pub struct ModelFlags {
 impl ModelFlags {
     fn spec(self, batch: usize, queries: usize, device: String) -> StepSpec {
         let ModelFlags { backbone, backbone_width, size, head, hidden } = self;
-        StepSpec { backbone, backbone_width, size, batch, queries, head, hidden, device }
+        StepSpec { backbone, backbone_width, size, batch, queries, head, hidden, device, query_mode: "random".into() }
     }
 }
 
@@ -53,6 +53,11 @@ pub enum What {
         /// Queries per image.
         #[arg(long, default_value_t = 4096)]
         queries: usize,
+        /// How the queries are drawn: random (one by one) or klein (in groups of four a
+        /// half-turn apart, the generated MLP's first layer once per group; the config's
+        /// `query_mode`).
+        #[arg(long, default_value = "random")]
+        query_mode: String,
         /// Timed steps (after one warm-up step).
         #[arg(long, default_value_t = 5)]
         runs: usize,
@@ -127,8 +132,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
             let spec = model.spec(batch, queries, device);
             vec![parity_line(&spec, &kernels, (&reference_device, &reference_kernels), level)?]
         }
-        What::TrainStep { model, batch, queries, runs, device, kernels, profile } => {
-            train_step_lines(&model.spec(batch, queries, device), runs, &kernels, profile)?
+        What::TrainStep { model, batch, queries, query_mode, runs, device, kernels, profile } => {
+            let spec = StepSpec { query_mode, ..model.spec(batch, queries, device) };
+            train_step_lines(&spec, runs, &kernels, profile)?
         }
         What::Density { level, runs, device, checkpoint } => {
             vec![density_line(level, runs, &device, checkpoint.as_deref())?]
