@@ -141,34 +141,37 @@ impl GeneratedMlp {
     /// ops otherwise.
     pub fn logits_with(&self, emb: &Tensor, kernels: Kernels) -> CResult<Tensor> {
         if crate::ops::fused(kernels, emb) && crate::ops::fused(kernels, &self.w1) {
-            let rest = Tensor::cat(&[&self.b1, &self.w2, &self.b2], 1)?;
-            return crate::ops::mlp::generated_mlp_logits(&self.w1, &rest, emb);
+            return crate::ops::mlp::generated_mlp_logits(&self.w1, &self.rest()?, emb);
         }
         self.logits(emb)
     }
 
     /// Logits `[B, 4G + P]` of the Klein groups of `groups [B, G, E]` (the queries
     /// `diag(KLEIN[k])·R_g` in the order of [`crate::ops::klein::klein_mlp_logits`]) followed by
-    /// the queries `plain [B, P, E]`, with the fused CPU ops; `None` where `kernels` does not
-    /// allow them, and the caller then embeds the groups' queries one by one.
+    /// the queries `plain [B, P, E]`, with the fused CPU ops (an error where `kernels` does not
+    /// allow them: the caller embeds the groups' queries one by one instead).
     pub fn logits_klein(
         &self,
         groups: &Tensor,
         classes: &[crate::ops::klein::FeatureClass],
         plain: &Tensor,
         kernels: Kernels,
-    ) -> CResult<Option<Tensor>> {
-        let fused = [groups, plain, &self.w1].iter().all(|t| crate::ops::fused(kernels, t));
-        if !fused || groups.track_op() {
-            return Ok(None);
+    ) -> CResult<Tensor> {
+        if ![groups, plain, &self.w1].iter().all(|t| crate::ops::fused(kernels, t)) {
+            candle_core::bail!("Klein queries need the fused CPU ops (f32 or f64 on the CPU)");
         }
-        let rest = Tensor::cat(&[&self.b1, &self.w2, &self.b2], 1)?;
+        let rest = self.rest()?;
         let structured = crate::ops::klein::klein_mlp_logits(&self.w1, &rest, groups, classes)?;
         if plain.dim(1)? == 0 {
-            return Ok(Some(structured));
+            return Ok(structured);
         }
         let alone = crate::ops::mlp::generated_mlp_logits(&self.w1, &rest, plain)?;
-        Ok(Some(Tensor::cat(&[&structured, &alone], 1)?))
+        Tensor::cat(&[&structured, &alone], 1)
+    }
+
+    /// `[b1 | w2 | b2]` (`[B, 2H+1]`), the fused ops' second input.
+    fn rest(&self) -> CResult<Tensor> {
+        Tensor::cat(&[&self.b1, &self.w2, &self.b2], 1)
     }
 }
 
@@ -273,22 +276,26 @@ impl Head {
         ))
     }
 
-    /// [`GeneratedMlp::logits_klein`] of the image features `[B, F]` for the hypernetwork head
-    /// with the fused CPU ops; `None` for the IPDF head or where the fused ops do not apply.
+    /// Whether [`Head::logits_klein`] applies to features like `features`: the hypernetwork
+    /// head with the fused CPU ops (checked before the caller embeds anything).
+    pub fn fuses_klein(&self, features: &Tensor) -> bool {
+        self.is_hyper() && crate::ops::fused(self.kernels, features)
+    }
+
+    /// [`GeneratedMlp::logits_klein`] of the image features `[B, F]`; an error where
+    /// [`Head::fuses_klein`] is false.
     pub fn logits_klein(
         &self,
         features: &Tensor,
         groups: &Tensor,
         classes: &[crate::ops::klein::FeatureClass],
         plain: &Tensor,
-    ) -> CResult<Option<Tensor>> {
-        if !self.is_hyper() || !crate::ops::fused(self.kernels, features) {
-            return Ok(None);
-        }
-        match self.generate(features)? {
-            Some(mlp) => mlp.logits_klein(groups, classes, plain, self.kernels),
-            None => Ok(None),
-        }
+    ) -> CResult<Tensor> {
+        let mlp = match self.generate(features)? {
+            Some(mlp) if self.fuses_klein(features) => mlp,
+            _ => candle_core::bail!("Klein queries need the hypernetwork head with the fused CPU ops"),
+        };
+        mlp.logits_klein(groups, classes, plain, self.kernels)
     }
 
     /// Whether this is the hypernetwork head.

@@ -192,7 +192,9 @@ impl Model {
         }
         let q = queries.len() / b;
         let classes = self.embedding.klein_classes();
-        let (Some(classes), true) = (classes, groups > 0) else { return self.logits(features, queries) };
+        let (Some(classes), true) = (classes, groups > 0 && self.head.fuses_klein(features)) else {
+            return self.logits(features, queries);
+        };
         let plain = q - GROUP * groups;
         let (base, alone): (Vec<[f32; 9]>, Vec<[f32; 9]>) = {
             let mut base = Vec::with_capacity(b * groups);
@@ -207,13 +209,7 @@ impl Model {
             Ok((self.embed(&base, &[b, groups])?, self.embed(&alone, &[b, plain])?))
         })?;
         let _g = crate::ops::profile::scope("phase.head_forward");
-        match self.head.logits_klein(features, &embedded.0, &classes, &embedded.1)? {
-            Some(logits) => Ok(logits),
-            None => {
-                drop(_g);
-                self.logits(features, queries)
-            }
-        }
+        Ok(self.head.logits_klein(features, &embedded.0, &classes, &embedded.1)?)
     }
 
     /// [`Model::loss_weighted`] on queries whose first `4·groups` per image are Klein groups
