@@ -113,7 +113,7 @@ pub enum QueryMode {
     /// `queries` uniform random rotations per image and step, all but the last one to four
     /// drawn in Klein groups `{R, diag(1,−1,−1)R, diag(−1,1,−1)R, diag(−1,−1,1)R}`: each
     /// query is still uniform, the four of a group lie a half-turn apart, and with a
-    /// positional encoding the generated MLP's first layer is computed once per group, a
+    /// positional or Wigner-D embedding the generated MLP's first layer is computed once per group, a
     /// quarter of its multiply-adds ([`crate::ops::klein`]). The ground truth and up to three
     /// more queries stand alone ([`crate::train::make_klein_queries`]).
     Klein,

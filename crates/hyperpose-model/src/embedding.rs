@@ -244,16 +244,23 @@ impl Embedding {
     }
 
     /// How each feature changes when two rows of the rotation change sign (the Klein groups of
-    /// [`crate::ops::klein`]): a positional encoding's cosines are even and its sines odd in
-    /// their entry's row. `None` for embeddings without that structure (Gaussian, Wigner-D,
-    /// SIREN, concatenations).
+    /// [`crate::ops::klein`]). A positional encoding's cosines are even and its sines odd in
+    /// their entry's row. Other fixed embeddings are probed ([`probed_klein_classes`]): real
+    /// Wigner-D features, and concatenations of them with positional ones, have a sign per
+    /// half-turn too (`D(hR) = D(h) D(R)`, `D(h)` diagonal with entries ±1 in the real basis).
+    /// `None` for embeddings without that structure (Gaussian features, SIREN).
     pub fn klein_classes(&self) -> Option<Vec<FeatureClass>> {
-        let Embedding::Positional(p) = self else { return None };
-        let sin_first = p.form == so3_fourier::PositionalForm::Ipdf;
-        let block = |sin: bool| {
-            (0..9u8).map(move |entry| if sin { FeatureClass::OddInRow(entry / 3) } else { FeatureClass::Even })
-        };
-        Some((0..p.frequencies).flat_map(|_| block(sin_first).chain(block(!sin_first))).collect())
+        match self {
+            Embedding::Positional(p) => {
+                let sin_first = p.form == so3_fourier::PositionalForm::Ipdf;
+                let block = |sin: bool| {
+                    (0..9u8).map(move |entry| if sin { FeatureClass::OddInRow(entry / 3) } else { FeatureClass::Even })
+                };
+                Some((0..p.frequencies).flat_map(|_| block(sin_first).chain(block(!sin_first))).collect())
+            }
+            Embedding::Fixed(e) => probed_klein_classes(e.as_ref()),
+            Embedding::Siren { .. } => None,
+        }
     }
 
     /// A CPU snapshot for the fast density path (SIREN weights copied out once).
@@ -275,6 +282,59 @@ impl Embedding {
             },
         })
     }
+}
+
+/// Rotations on which [`probed_klein_classes`] compares features: enough that no feature is
+/// near zero on all of them by chance.
+const KLEIN_PROBES: usize = 16;
+
+/// The Klein class of each feature of `e`, read off its values on [`KLEIN_PROBES`] fixed
+/// rotations `R` and on `h·R` for the three half-turns `h`: `None` unless every feature
+/// is ± itself under each `h`, with signs that make one of the group's four characters.
+/// A feature near zero on a probe says nothing there; one near zero on all of them counts as
+/// even (the classes only have to reproduce the values).
+pub fn probed_klein_classes(e: &dyn RotationEmbedding) -> Option<Vec<FeatureClass>> {
+    use crate::ops::klein::KLEIN;
+    // Features are f32 of magnitude ≲ 1 whose phases reach a few tens of radians: their
+    // rounding is ~1e-5, well below the tolerance, and an unrelated feature misses it.
+    const TOL: f32 = 1e-3;
+    let rots: Vec<[f32; 9]> =
+        so3_grid::uniform_rotations(0x4b4c_4549, KLEIN_PROBES).iter().map(so3_grid::to_row_major_f32).collect();
+    let d = e.dim();
+    let base = e.embed(&rots);
+    // signs[i][k]: feature i's sign under KLEIN[k + 1]; 0 while no probe has decided it.
+    let mut signs = vec![[0i8; 3]; d];
+    for (k, h) in KLEIN[1..].iter().enumerate() {
+        let turned: Vec<[f32; 9]> = rots.iter().map(|r| std::array::from_fn(|i| r[i] * h[i / 3] as f32)).collect();
+        let got = e.embed(&turned);
+        for (x, y) in base.chunks_exact(d).zip(got.chunks_exact(d)) {
+            for (i, (&x, &y)) in x.iter().zip(y).enumerate() {
+                let tol = TOL * (1.0 + x.abs());
+                let s = match ((y - x).abs() <= tol, (y + x).abs() <= tol) {
+                    (true, true) => continue,
+                    (true, false) => 1,
+                    (false, true) => -1,
+                    (false, false) => return None,
+                };
+                match signs[i][k] {
+                    0 => signs[i][k] = s,
+                    prev if prev != s => return None,
+                    _ => {}
+                }
+            }
+        }
+    }
+    signs
+        .iter()
+        .map(|s| match s.map(|v| v >= 0) {
+            [true, true, true] => Some(FeatureClass::Even),
+            // Row r's sign: negated by the two half-turns whose diagonals hold −1 in row r.
+            [true, false, false] => Some(FeatureClass::OddInRow(0)),
+            [false, true, false] => Some(FeatureClass::OddInRow(1)),
+            [false, false, true] => Some(FeatureClass::OddInRow(2)),
+            _ => None,
+        })
+        .collect()
 }
 
 /// Largest phase for which [`sin_cos_fast`] is used (beyond it f32 phases are noise anyway).
@@ -434,11 +494,26 @@ mod tests {
     fn klein_classes_say_how_features_change_when_rows_change_sign() {
         use crate::ops::klein::KLEIN;
         let rots: Vec<[f32; 9]> = so3_grid::uniform_rotations(9, 50).iter().map(so3_grid::to_row_major_f32).collect();
-        for p in [PositionalEncoding::paper(4), PositionalEncoding::ipdf(3)] {
-            let e = Embedding::Positional(p);
+        let concat = || {
+            let parts: Vec<Box<dyn RotationEmbedding>> =
+                vec![Box::new(PositionalEncoding::paper(2)), Box::new(WignerFeatures::new(2))];
+            Embedding::Fixed(Box::new(ConcatEmbedding::new(parts)))
+        };
+        let embeddings = [
+            Embedding::Positional(PositionalEncoding::paper(4)),
+            Embedding::Positional(PositionalEncoding::ipdf(3)),
+            Embedding::Fixed(Box::new(WignerFeatures::new(3))),
+            concat(),
+        ];
+        for e in &embeddings {
             let classes = e.klein_classes().unwrap();
-            assert_eq!(classes.len(), p.dim());
-            assert_eq!(classes.iter().filter(|c| **c == FeatureClass::Even).count(), p.dim() / 2);
+            assert_eq!(classes.len(), e.dim());
+            // Every character of the group occurs (a wrong probe would tend to call all even).
+            for c in
+                [FeatureClass::Even, FeatureClass::OddInRow(0), FeatureClass::OddInRow(1), FeatureClass::OddInRow(2)]
+            {
+                assert!(classes.contains(&c), "{c:?} missing");
+            }
             let base = e.embed(&rots, &[rots.len()], &Device::Cpu).unwrap().to_vec2::<f32>().unwrap();
             for signs in KLEIN {
                 let flipped: Vec<[f32; 9]> =
@@ -450,10 +525,16 @@ mod tests {
                             FeatureClass::Even => 1.0,
                             FeatureClass::OddInRow(r) => signs[*r as usize] as f32,
                         };
-                        assert!((y - s * x).abs() < 1e-6, "{p:?} {c:?}: {y} against {s}·{x}");
+                        assert!((y - s * x).abs() < 2e-5, "{c:?}: {y} against {s}·{x}");
                     }
                 }
             }
+        }
+        // The probe agrees with the positional encoding's classes worked out by hand.
+        for p in [PositionalEncoding::paper(4), PositionalEncoding::ipdf(3)] {
+            let by_hand = Embedding::Positional(p).klein_classes().unwrap();
+            assert_eq!(probed_klein_classes(&p).unwrap(), by_hand);
+            assert_eq!(by_hand.iter().filter(|c| **c == FeatureClass::Even).count(), p.dim() / 2);
         }
         let gaussian = Embedding::Fixed(Box::new(GaussianFourierFeatures::new(8, 1.0, 0)));
         assert!(gaussian.klein_classes().is_none());

@@ -90,6 +90,11 @@ impl Model {
         &self.params
     }
 
+    /// The embedding of query rotations.
+    pub fn embedding(&self) -> &Embedding {
+        &self.embedding
+    }
+
     /// The device the model runs on.
     pub fn device(&self) -> &Device {
         self.params.device()
@@ -179,9 +184,10 @@ impl Model {
     /// Logits `[B, Q]` as [`Model::logits`], where each image's first `4·groups` queries are
     /// Klein groups: query `4g + k` is `diag(KLEIN[k])` times query `4g` (two of its rows
     /// negated, [`crate::ops::klein`]), as [`crate::train::make_klein_queries`] draws them.
-    /// The hypernetwork head on the CPU with a positional encoding then embeds one query per
-    /// group and computes the generated MLP's first layer once per group; everywhere else the
-    /// queries are embedded one by one, with the same values.
+    /// The hypernetwork head on the CPU with an embedding that has Klein classes
+    /// ([`Embedding::klein_classes`]: positional, Wigner-D, concatenations of them) then embeds
+    /// one query per group and computes the generated MLP's first layer once per group;
+    /// everywhere else the queries are embedded one by one, with the same values.
     pub fn logits_klein(&self, features: &Tensor, queries: &[[f32; 9]], groups: usize) -> Result<Tensor> {
         let b = features.dim(0)?;
         if b == 0 || queries.len() % b != 0 || queries.len() / b < GROUP * groups {

@@ -275,7 +275,8 @@ fn siren_head_gradients_match_on_the_fused_op() {
 /// Klein-group queries ([`hyperpose_model::train::make_klein_queries`]): each group is one
 /// rotation with two rows negated three ways, the ground truth is the last query, and the
 /// model's Klein path (the first layer once per group) gives the logits and every head
-/// gradient of the same queries embedded one by one, with the fused kernels and with candle's.
+/// gradient of the same queries embedded one by one, with the fused kernels and with candle's,
+/// for a positional encoding and for Wigner-D features.
 #[test]
 fn klein_queries_give_the_logits_and_gradients_of_the_queries_one_by_one() {
     use hyperpose_model::ops::klein::{GROUP, KLEIN};
@@ -314,50 +315,61 @@ fn klein_queries_give_the_logits_and_gradients_of_the_queries_one_by_one() {
         &Device::Cpu,
     )
     .unwrap();
-    let run = |kernels: hyperpose_model::Kernels, groups: usize| {
+    // The positional encoding's classes are worked out by hand, the Wigner-D features' probed.
+    for embedding in [EmbeddingConfig::default(), EmbeddingConfig::Wigner { max_degree: 2 }] {
+        let run = |kernels: hyperpose_model::Kernels, groups: usize| {
+            let cfg = ModelConfig {
+                kernels,
+                precision: hyperpose_model::Precision::F64,
+                ..small(HeadConfig::Hyper { hidden: 24 }, embedding.clone())
+            };
+            let model = Model::new(&cfg, &Device::Cpu, 6).unwrap();
+            let l = model.logits_klein(&features, &queries, groups).unwrap();
+            let logits: Vec<f64> = l.flatten_all().unwrap().to_vec1().unwrap();
+            let w: Vec<f64> = (0..3 * q).map(|i| ((i * 7 % 31) as f64 / 15.0) - 1.0).collect();
+            let g = (l * Tensor::from_vec(w, (3, q), &Device::Cpu).unwrap())
+                .unwrap()
+                .sum_all()
+                .unwrap()
+                .backward()
+                .unwrap();
+            let grads: Vec<Vec<f64>> = model
+                .params()
+                .iter()
+                .filter(|(n, _)| n.starts_with("head."))
+                .map(|(_, p)| g.get(p.var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap())
+                .collect();
+            (logits, grads)
+        };
+        let rel = |a: &[f64], b: &[f64]| {
+            let scale = b.iter().fold(1e-12f64, |m, v| m.max(v.abs()));
+            a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f64, f64::max) / scale
+        };
+        // Groups only, no lone query after them (scoring rather than training).
         let cfg = ModelConfig {
-            kernels,
             precision: hyperpose_model::Precision::F64,
-            ..small(HeadConfig::Hyper { hidden: 24 }, EmbeddingConfig::default())
+            ..small(HeadConfig::Hyper { hidden: 24 }, embedding.clone())
         };
         let model = Model::new(&cfg, &Device::Cpu, 6).unwrap();
-        let l = model.logits_klein(&features, &queries, groups).unwrap();
-        let logits: Vec<f64> = l.flatten_all().unwrap().to_vec1().unwrap();
-        let w: Vec<f64> = (0..3 * q).map(|i| ((i * 7 % 31) as f64 / 15.0) - 1.0).collect();
-        let g =
-            (l * Tensor::from_vec(w, (3, q), &Device::Cpu).unwrap()).unwrap().sum_all().unwrap().backward().unwrap();
-        let grads: Vec<Vec<f64>> = model
-            .params()
-            .iter()
-            .filter(|(n, _)| n.starts_with("head."))
-            .map(|(_, p)| g.get(p.var.as_tensor()).unwrap().flatten_all().unwrap().to_vec1().unwrap())
-            .collect();
-        (logits, grads)
-    };
-    let rel = |a: &[f64], b: &[f64]| {
-        let scale = b.iter().fold(1e-12f64, |m, v| m.max(v.abs()));
-        a.iter().zip(b).map(|(x, y)| (x - y).abs()).fold(0f64, f64::max) / scale
-    };
-    // Groups only, no lone query after them (scoring rather than training).
-    let cfg = ModelConfig {
-        precision: hyperpose_model::Precision::F64,
-        ..small(HeadConfig::Hyper { hidden: 24 }, EmbeddingConfig::default())
-    };
-    let model = Model::new(&cfg, &Device::Cpu, 6).unwrap();
-    let only_groups: Vec<[f32; 9]> =
-        queries.chunks_exact(q).flat_map(|image| image[..GROUP * groups].to_vec()).collect();
-    let k: Vec<f64> =
-        model.logits_klein(&features, &only_groups, groups).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-    let p: Vec<f64> = model.logits(&features, &only_groups).unwrap().flatten_all().unwrap().to_vec1().unwrap();
-    assert_eq!(k.len(), 3 * GROUP * groups);
-    assert!(rel(&k, &p) < 1e-12, "groups only: logits differ by {:e}", rel(&k, &p));
-    let (lp, gp) = run(hyperpose_model::Kernels::Fused, 0);
-    for (kernels, name) in [(hyperpose_model::Kernels::Fused, "fused"), (hyperpose_model::Kernels::Candle, "candle")] {
-        let (lk, gk) = run(kernels, groups);
-        assert!(rel(&lk, &lp) < 1e-12, "{name}: logits differ by {:e}", rel(&lk, &lp));
-        assert!(gk.len() >= 4);
-        for (k, p) in gk.iter().zip(&gp) {
-            assert!(rel(k, p) < 1e-10, "{name}: a head gradient differs by {:e}", rel(k, p));
+        // Else the comparisons below would hold trivially: both sides one by one.
+        assert!(model.embedding().klein_classes().is_some(), "{embedding:?} has no Klein classes");
+        let only_groups: Vec<[f32; 9]> =
+            queries.chunks_exact(q).flat_map(|image| image[..GROUP * groups].to_vec()).collect();
+        let k: Vec<f64> =
+            model.logits_klein(&features, &only_groups, groups).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        let p: Vec<f64> = model.logits(&features, &only_groups).unwrap().flatten_all().unwrap().to_vec1().unwrap();
+        assert_eq!(k.len(), 3 * GROUP * groups);
+        assert!(rel(&k, &p) < 1e-12, "{embedding:?}, groups only: logits differ by {:e}", rel(&k, &p));
+        let (lp, gp) = run(hyperpose_model::Kernels::Fused, 0);
+        for (kernels, name) in
+            [(hyperpose_model::Kernels::Fused, "fused"), (hyperpose_model::Kernels::Candle, "candle")]
+        {
+            let (lk, gk) = run(kernels, groups);
+            assert!(rel(&lk, &lp) < 1e-12, "{embedding:?}, {name}: logits differ by {:e}", rel(&lk, &lp));
+            assert!(gk.len() >= 4);
+            for (k, p) in gk.iter().zip(&gp) {
+                assert!(rel(k, p) < 1e-10, "{embedding:?}, {name}: a head gradient differs by {:e}", rel(k, p));
+            }
         }
     }
 }

@@ -34,8 +34,9 @@ pub const GROUP: usize = 4;
 /// group is `diag(KLEIN[k])·R`.
 pub const KLEIN: [[f64; 3]; GROUP] = [[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]];
 
-/// Groups per chunk: the four `[C×H]` partial products (4 × 32 × 512 floats, 256 KB) stay
-/// in L2.
+/// Groups per chunk: the four `[C×H]` partial products (4 × 64 × 512 f32, 512 KB) stay in
+/// a 512 KB L2 or little beyond it; 32 groups re-packed the 512-wide operand of each small
+/// product too often (docs/performance.md, "Klein-group queries").
 const GROUPS_PER_CHUNK: usize = 64;
 
 /// A feature's class under the Klein group: even (the same for the four queries), or odd in
