@@ -295,9 +295,10 @@ const KLEIN_PROBES: usize = 16;
 /// even (the classes only have to reproduce the values).
 pub fn probed_klein_classes(e: &dyn RotationEmbedding) -> Option<Vec<FeatureClass>> {
     use crate::ops::klein::KLEIN;
-    // Features are f32 of magnitude ≲ 1 whose phases reach a few tens of radians: their
-    // rounding is ~1e-5, well below the tolerance, and an unrelated feature misses it.
-    const TOL: f32 = 1e-3;
+    // Negating a row is exact in floating point, and the positional and Wigner-D features
+    // follow it exactly (sines are odd, the recursion's products keep their signs); the
+    // tolerance only bounds how far the Klein path may stray from the one-by-one values.
+    const TOL: f32 = 1e-5;
     let rots: Vec<[f32; 9]> =
         so3_grid::uniform_rotations(0x4b4c_4549, KLEIN_PROBES).iter().map(so3_grid::to_row_major_f32).collect();
     let d = e.dim();
