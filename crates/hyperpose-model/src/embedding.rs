@@ -294,7 +294,7 @@ const KLEIN_PROBES: usize = 16;
 /// A feature near zero on a probe says nothing there; one near zero on all of them counts as
 /// even (the classes only have to reproduce the values).
 pub fn probed_klein_classes(e: &dyn RotationEmbedding) -> Option<Vec<FeatureClass>> {
-    use crate::ops::klein::KLEIN;
+    use crate::ops::klein::{klein_turn, KLEIN};
     // Negating a row is exact in floating point, and the positional and Wigner-D features
     // follow it exactly (sines are odd, the recursion's products keep their signs); the
     // tolerance only bounds how far the Klein path may stray from the one-by-one values.
@@ -306,7 +306,7 @@ pub fn probed_klein_classes(e: &dyn RotationEmbedding) -> Option<Vec<FeatureClas
     // signs[i][k]: feature i's sign under KLEIN[k + 1]; 0 while no probe has decided it.
     let mut signs = vec![[0i8; 3]; d];
     for (k, h) in KLEIN[1..].iter().enumerate() {
-        let turned: Vec<[f32; 9]> = rots.iter().map(|r| std::array::from_fn(|i| r[i] * h[i / 3] as f32)).collect();
+        let turned: Vec<[f32; 9]> = rots.iter().map(|r| klein_turn(r, h)).collect();
         let got = e.embed(&turned);
         for (x, y) in base.chunks_exact(d).zip(got.chunks_exact(d)) {
             for (i, (&x, &y)) in x.iter().zip(y).enumerate() {
@@ -493,7 +493,7 @@ mod tests {
 
     #[test]
     fn klein_classes_say_how_features_change_when_rows_change_sign() {
-        use crate::ops::klein::KLEIN;
+        use crate::ops::klein::{klein_turn, KLEIN};
         let rots: Vec<[f32; 9]> = so3_grid::uniform_rotations(9, 50).iter().map(so3_grid::to_row_major_f32).collect();
         let concat = || {
             let parts: Vec<Box<dyn RotationEmbedding>> =
@@ -517,8 +517,7 @@ mod tests {
             }
             let base = e.embed(&rots, &[rots.len()], &Device::Cpu).unwrap().to_vec2::<f32>().unwrap();
             for signs in KLEIN {
-                let flipped: Vec<[f32; 9]> =
-                    rots.iter().map(|r| std::array::from_fn(|i| r[i] * signs[i / 3] as f32)).collect();
+                let flipped: Vec<[f32; 9]> = rots.iter().map(|r| klein_turn(r, &signs)).collect();
                 let got = e.embed(&flipped, &[rots.len()], &Device::Cpu).unwrap().to_vec2::<f32>().unwrap();
                 for (b, g) in base.iter().zip(&got) {
                     for ((x, y), c) in b.iter().zip(g).zip(&classes) {

@@ -12,7 +12,7 @@ use crate::density::{logsumexp, mlp_logits, CpuMlp};
 use crate::embedding::Embedding;
 use crate::error::{ModelError, Result};
 use crate::head::Head;
-use crate::ops::klein::GROUP;
+use crate::ops::klein::{FeatureClass, GROUP};
 use crate::params::ParamStore;
 use crate::resnet::{load_torchvision, BatchNorm2d, ResNet};
 
@@ -35,6 +35,9 @@ pub struct Model {
     feature_norm: Option<BatchNorm2d>,
     head: Head,
     embedding: Embedding,
+    /// [`Embedding::klein_classes`], worked out once: probing an embedding costs 64 of its
+    /// evaluations, and every Klein step needs the classes.
+    klein_classes: Option<Vec<FeatureClass>>,
 }
 
 fn ln_pi2() -> f64 {
@@ -63,7 +66,8 @@ impl Model {
             true => Some(BatchNorm2d::standardize(&mut params, FEATURE_NORM, feat_dim)?),
             false => None,
         };
-        Ok(Model { cfg: cfg.clone(), params, backbone, feature_norm, head, embedding })
+        let klein_classes = embedding.klein_classes();
+        Ok(Model { cfg: cfg.clone(), params, backbone, feature_norm, head, embedding, klein_classes })
     }
 
     /// Loads a run folder written by training: its `state.json` (configuration) and
@@ -197,8 +201,7 @@ impl Model {
             )));
         }
         let q = queries.len() / b;
-        let classes = self.embedding.klein_classes();
-        let (Some(classes), true) = (classes, groups > 0 && self.head.fuses_klein(features)) else {
+        let (Some(classes), true) = (&self.klein_classes, groups > 0 && self.head.fuses_klein(features)) else {
             return self.logits(features, queries);
         };
         let plain = q - GROUP * groups;
@@ -215,7 +218,7 @@ impl Model {
             Ok((self.embed(&base, &[b, groups])?, self.embed(&alone, &[b, plain])?))
         })?;
         let _g = crate::ops::profile::scope("phase.head_forward");
-        Ok(self.head.logits_klein(features, &embedded.0, &classes, &embedded.1)?)
+        Ok(self.head.logits_klein(features, &embedded.0, classes, &embedded.1)?)
     }
 
     /// [`Model::loss_weighted`] on queries whose first `4·groups` per image are Klein groups

@@ -51,7 +51,7 @@ use crate::checkpoint::{
 use crate::config::{DataFormat, QueryMode, TrainConfig};
 use crate::error::{ModelError, Result};
 use crate::model::Model;
-use crate::ops::klein::{GROUP, KLEIN};
+use crate::ops::klein::{klein_turn, GROUP, KLEIN};
 use crate::ops::profile;
 use crate::params::read_safetensors;
 
@@ -257,8 +257,7 @@ pub fn make_klein_queries(seed: u64, step: u64, b: usize, q: usize, gt: &[f32; 9
     let mut out = Vec::with_capacity(q);
     for r in &drawn[..groups] {
         let base = so3_grid::to_row_major_f32(&(r * t));
-        // Negating rows is exact in f32, so the four queries are exactly one group.
-        out.extend(KLEIN.iter().map(|signs| std::array::from_fn(|i| base[i] * signs[i / 3] as f32)));
+        out.extend(KLEIN.iter().map(|signs| klein_turn(&base, signs)));
     }
     out.extend(drawn[groups..].iter().map(|r| so3_grid::to_row_major_f32(&(r * t))));
     *out.last_mut().expect("non-empty") = *gt;

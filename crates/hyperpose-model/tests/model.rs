@@ -279,7 +279,7 @@ fn siren_head_gradients_match_on_the_fused_op() {
 /// for a positional encoding and for Wigner-D features.
 #[test]
 fn klein_queries_give_the_logits_and_gradients_of_the_queries_one_by_one() {
-    use hyperpose_model::ops::klein::{GROUP, KLEIN};
+    use hyperpose_model::ops::klein::{klein_turn, GROUP, KLEIN};
     use hyperpose_model::train::{klein_groups, make_klein_queries};
     let gts: Vec<[f32; 9]> = so3_grid::uniform_rotations(8, 3).iter().map(so3_grid::to_row_major_f32).collect();
     let q = 203;
@@ -292,8 +292,7 @@ fn klein_queries_give_the_logits_and_gradients_of_the_queries_one_by_one() {
         assert_eq!(image.last(), Some(gt));
         for group in image[..GROUP * groups].chunks_exact(GROUP) {
             for (r, signs) in group.iter().zip(KLEIN) {
-                let want: [f32; 9] = std::array::from_fn(|i| group[0][i] * signs[i / 3] as f32);
-                assert_eq!(*r, want);
+                assert_eq!(*r, klein_turn(&group[0], &signs));
             }
         }
         for r in image {

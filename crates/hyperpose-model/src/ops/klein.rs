@@ -34,6 +34,12 @@ pub const GROUP: usize = 4;
 /// group is `diag(KLEIN[k])·R`.
 pub const KLEIN: [[f64; 3]; GROUP] = [[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]];
 
+/// `diag(signs)·r` for a row-major rotation `r`: its rows scaled by `signs` (one of [`KLEIN`]),
+/// exact in f32, so the turned rotations of a group are exactly one group.
+pub fn klein_turn(r: &[f32; 9], signs: &[f64; 3]) -> [f32; 9] {
+    std::array::from_fn(|i| r[i] * signs[i / 3] as f32)
+}
+
 /// Groups per chunk: the four `[C×H]` partial products (4 × 64 × 512 f32, 512 KB) stay in
 /// a 512 KB L2 or little beyond it; 32 groups re-packed the 512-wide operand of each small
 /// product too often (docs/performance.md, "Klein-group queries").
