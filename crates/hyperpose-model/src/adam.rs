@@ -21,10 +21,11 @@ use std::cell::RefCell;
 use std::collections::HashMap;
 
 use candle_core::backprop::GradStore;
-use candle_core::{CpuStorage, DType, Device, InplaceOp1, Layout, Result as CResult, Tensor, Var};
+use candle_core::{CpuStorage, DType, Device, InplaceOp1, Layout, Result as CResult, Tensor, TensorId, Var};
 use rayon::prelude::*;
 
 use crate::error::{ModelError, Result};
+use crate::ops::outer::OuterGrad;
 
 /// Adam's hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -62,14 +63,63 @@ struct FusedStep<'a> {
     grad: &'a [f32],
     m: RefCell<&'a mut [f32]>,
     v: RefCell<&'a mut [f32]>,
-    lr: f32,
-    beta1: f32,
-    beta2: f32,
-    eps: f32,
-    bc1: f32,
-    bc2_sqrt: f32,
-    /// Gradient scale (clipping); 1 multiplies exactly, so an unclipped step is unchanged.
-    gscale: f32,
+    c: AdamCoeffs,
+}
+
+/// Adam's coefficients for one parameter and step: `p -= step·m / (√v / bc2_sqrt + eps)` with `step` = lr / (1 − β₁ᵗ).
+#[derive(Debug, Clone, Copy)]
+pub(crate) struct AdamCoeffs {
+    pub(crate) beta1: f32,
+    pub(crate) beta2: f32,
+    pub(crate) eps: f32,
+    pub(crate) step: f32,
+    pub(crate) bc2_sqrt: f32,
+    /// The gradient's scale (clipping).
+    pub(crate) gscale: f32,
+}
+
+impl AdamCoeffs {
+    /// One element's update with gradient `g`, each product and sum rounded on its own (Rust
+    /// does not contract them into fused multiply-adds), as the AVX2 kernel of the deferred
+    /// path rounds them too (`ops::skinny`).
+    #[inline(always)]
+    pub(crate) fn update(&self, p: &mut f32, m: &mut f32, v: &mut f32, g: f32) {
+        let gi = g * self.gscale;
+        let mi = self.beta1 * *m + (1.0 - self.beta1) * gi;
+        let vi = self.beta2 * *v + (1.0 - self.beta2) * gi * gi;
+        *m = mi;
+        *v = vi;
+        *p -= self.step * mi / (vi.sqrt() / self.bc2_sqrt + self.eps);
+    }
+
+    /// [`AdamCoeffs::update`] on every element of `p`, `m`, `v` with gradients `g` (equal
+    /// lengths), on eight lanes where the CPU has AVX2: the same roundings (each operation is
+    /// IEEE-exact on either width), half the square roots and divisions of the baseline's four
+    /// lanes, which bounded the update of the hyper-layer once its gradient no longer came
+    /// from memory (`ops::outer`).
+    pub(crate) fn update_slice(&self, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+        #[cfg(target_arch = "x86_64")]
+        if is_x86_feature_detected!("avx2") {
+            // SAFETY: AVX2 was detected just above.
+            return unsafe { self.update_slice_avx2(p, m, v, g) };
+        }
+        self.update_slice_plain(p, m, v, g)
+    }
+
+    #[cfg(target_arch = "x86_64")]
+    #[target_feature(enable = "avx2")]
+    unsafe fn update_slice_avx2(&self, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+        self.update_slice_plain(p, m, v, g)
+    }
+
+    #[inline(always)]
+    fn update_slice_plain(&self, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
+        let n = p.len();
+        let (m, v, g) = (&mut m[..n], &mut v[..n], &g[..n]);
+        for i in 0..n {
+            self.update(&mut p[i], &mut m[i], &mut v[i], g[i]);
+        }
+    }
 }
 
 const CHUNK: usize = 1 << 14;
@@ -95,18 +145,8 @@ impl InplaceOp1 for FusedStep<'_> {
         if p.len() != self.grad.len() || p.len() != m.len() {
             candle_core::bail!("fused adam: parameter, gradient and moment lengths differ");
         }
-        let (b1, b2, eps, step) = (self.beta1, self.beta2, self.eps, self.lr / self.bc1);
-        let (bc2s, gscale) = (self.bc2_sqrt, self.gscale);
-        let update = |(((p, g), m), v): AdamChunk<'_>| {
-            for i in 0..p.len() {
-                let gi = g[i] * gscale;
-                let mi = b1 * m[i] + (1.0 - b1) * gi;
-                let vi = b2 * v[i] + (1.0 - b2) * gi * gi;
-                m[i] = mi;
-                v[i] = vi;
-                p[i] -= step * mi / (vi.sqrt() / bc2s + eps);
-            }
-        };
+        let c = self.c;
+        let update = |(((p, g), m), v): AdamChunk<'_>| c.update_slice(p, m, v, g);
         if p.len() >= 2 * CHUNK {
             p.par_chunks_mut(CHUNK)
                 .zip(self.grad.par_chunks(CHUNK))
@@ -117,6 +157,47 @@ impl InplaceOp1 for FusedStep<'_> {
             update((((p, self.grad), &mut m[..]), &mut v[..]));
         }
         Ok(())
+    }
+}
+
+/// A parameter's gradient: in the [`GradStore`], or left as factors by its layer.
+enum Grad<'a> {
+    Tensor(&'a Tensor),
+    Outer(&'a OuterGrad),
+}
+
+/// `var`'s gradient in `grads`, else among `deferred`.
+fn grad_of<'a>(grads: &'a GradStore, deferred: &'a [(TensorId, OuterGrad)], var: &Var) -> Option<Grad<'a>> {
+    if let Some(g) = grads.get(var.as_tensor()) {
+        return Some(Grad::Tensor(g));
+    }
+    let id = var.as_tensor().id();
+    deferred.iter().find(|(i, _)| *i == id).map(|(_, o)| Grad::Outer(o))
+}
+
+/// The update of a parameter whose gradient is an [`OuterGrad`], in place.
+struct OuterStep<'a> {
+    grad: &'a OuterGrad,
+    m: RefCell<&'a mut [f32]>,
+    v: RefCell<&'a mut [f32]>,
+    c: AdamCoeffs,
+}
+
+impl InplaceOp1 for OuterStep<'_> {
+    fn name(&self) -> &'static str {
+        "fused-adam-outer"
+    }
+
+    fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> CResult<()> {
+        let (start, end) = layout
+            .contiguous_offsets()
+            .ok_or_else(|| candle_core::Error::Msg("fused adam: parameter is not contiguous".into()))?;
+        let p = match storage {
+            CpuStorage::F32(v) => &mut v[start..end],
+            _ => candle_core::bail!("fused adam: parameters must be f32"),
+        };
+        let (mut m, mut v) = (self.m.borrow_mut(), self.v.borrow_mut());
+        crate::ops::outer::adam_step(self.grad, p, &mut m, &mut v, &self.c)
     }
 }
 
@@ -170,9 +251,23 @@ impl Adam {
     /// one), accumulated in f64 in a fixed order (see the module documentation). NaN or ∞
     /// when any gradient element is.
     pub fn grad_norm(&self, grads: &GradStore) -> Result<f64> {
+        self.grad_norm_with(grads, &[])
+    }
+
+    /// [`Adam::grad_norm`] counting `deferred` too: the gradients that a layer left as
+    /// factors instead of in `grads` ([`crate::ops::outer`]), each given with its weight's
+    /// [`TensorId`]; their squared norms come from the factors' Gram matrices.
+    pub fn grad_norm_with(&self, grads: &GradStore, deferred: &[(TensorId, OuterGrad)]) -> Result<f64> {
         let mut total = 0f64;
         for (_, var) in &self.params {
-            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let g = match grad_of(grads, deferred, var) {
+                Some(Grad::Tensor(g)) => g,
+                Some(Grad::Outer(o)) => {
+                    total += o.squared_norm();
+                    continue;
+                }
+                None => continue,
+            };
             total += match var.device() {
                 Device::Cpu if g.dtype() == DType::F32 => crate::ops::storage::with_slice::<f32, _>(g, "adam", |gs| {
                     // Eight accumulators (batch norm's `sum2`): one running sum waited on the
@@ -193,32 +288,55 @@ impl Adam {
 
     /// [`Adam::step`] on the gradients multiplied by `scale` (the clipping factor).
     pub fn step_scaled(&mut self, grads: &GradStore, lr: f64, scale: f64) -> Result<()> {
+        self.step_with(grads, &[], lr, scale)
+    }
+
+    /// [`Adam::step_scaled`] with the `deferred` gradients of [`Adam::grad_norm_with`] as
+    /// well. On the CPU each deferred gradient element is made inside the update and never
+    /// stored (`ops::outer`); the step is the one its dense gradient would give.
+    pub fn step_with(
+        &mut self,
+        grads: &GradStore,
+        deferred: &[(TensorId, OuterGrad)],
+        lr: f64,
+        scale: f64,
+    ) -> Result<()> {
         self.step += 1;
         let t = self.step as i32;
         let bc1 = 1.0 - self.cfg.beta1.powi(t);
         let bc2 = 1.0 - self.cfg.beta2.powi(t);
         for (((_, var), mom), &lr_scale) in self.params.iter().zip(self.moments.iter_mut()).zip(&self.lr_scales) {
-            let Some(g) = grads.get(var.as_tensor()) else { continue };
+            let Some(grad) = grad_of(grads, deferred, var) else { continue };
             let lr = lr * lr_scale;
-            match mom {
-                Moments::Cpu(m, v) => {
+            let coeffs = AdamCoeffs {
+                beta1: self.cfg.beta1 as f32,
+                beta2: self.cfg.beta2 as f32,
+                eps: self.cfg.eps as f32,
+                step: lr as f32 / bc1 as f32,
+                bc2_sqrt: bc2.sqrt() as f32,
+                gscale: scale as f32,
+            };
+            match (mom, grad) {
+                (Moments::Cpu(m, v), Grad::Tensor(g)) => {
                     crate::ops::storage::with_slice::<f32, _>(g, "adam", |gs| {
-                        let op = FusedStep {
-                            grad: gs,
-                            m: RefCell::new(&mut m[..]),
-                            v: RefCell::new(&mut v[..]),
-                            lr: lr as f32,
-                            beta1: self.cfg.beta1 as f32,
-                            beta2: self.cfg.beta2 as f32,
-                            eps: self.cfg.eps as f32,
-                            bc1: bc1 as f32,
-                            bc2_sqrt: bc2.sqrt() as f32,
-                            gscale: scale as f32,
-                        };
+                        let op =
+                            FusedStep { grad: gs, m: RefCell::new(&mut m[..]), v: RefCell::new(&mut v[..]), c: coeffs };
                         var.as_tensor().inplace_op1(&op)
                     })?;
                 }
-                Moments::Device(m, v) => {
+                (Moments::Cpu(m, v), Grad::Outer(o)) => {
+                    let op = OuterStep { grad: o, m: RefCell::new(&mut m[..]), v: RefCell::new(&mut v[..]), c: coeffs };
+                    var.as_tensor().inplace_op1(&op)?;
+                }
+                (Moments::Device(m, v), grad) => {
+                    let dense;
+                    let g = match grad {
+                        Grad::Tensor(g) => g,
+                        Grad::Outer(o) => {
+                            dense = Tensor::from_vec(o.to_dense(), o.shape(), var.device())?.to_dtype(var.dtype())?;
+                            &dense
+                        }
+                    };
                     let (b1, b2) = (self.cfg.beta1, self.cfg.beta2);
                     let scaled;
                     let g = if scale == 1.0 {
@@ -439,5 +557,56 @@ mod tests {
         // A NaN anywhere makes the norm NaN.
         let bad = (va.as_tensor() * f64::NAN).unwrap().sum_all().unwrap().backward().unwrap();
         assert!(a.grad_norm(&bad).unwrap().is_nan());
+    }
+
+    /// A gradient left as factors ([`OuterGrad`]) moves the weight, the moments and the
+    /// norm exactly as its dense form in the gradient store does: the same bits after three
+    /// steps (clipped, with a group's learning-rate scale, a row count off the kernel's tiles
+    /// and a width off its vectors), the same norm to f32 precision, whatever the thread count; and a
+    /// NaN in a factor makes the norm NaN.
+    #[test]
+    fn deferred_gradient_steps_as_its_dense_form() {
+        let (nb, f, n) = (5usize, 37usize, 101usize);
+        let vals = |len: usize, seed: f32| (0..len).map(|i| ((i as f32 + seed) * 0.731).sin()).collect::<Vec<f32>>();
+        let w0 = vals(n * f, 0.5);
+        let make = || Var::from_slice(&w0, (n, f), &Device::Cpu).unwrap();
+        let (va, vb) = (make(), make());
+        let mut a = Adam::new(vec![("head.w1.weight".into(), va.clone())], AdamConfig::default()).unwrap();
+        let mut b = Adam::new(vec![("head.w1.weight".into(), vb.clone())], AdamConfig::default()).unwrap();
+        a.set_lr_scale("head.", 0.5);
+        b.set_lr_scale("head.", 0.5);
+        let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
+        for t in 0..3u32 {
+            let g = OuterGrad::new(vals(nb * f, 7.0 + t as f32), vals(nb * n, 11.0 + t as f32), nb, f, n).unwrap();
+            // The dense path: the same gradient in a gradient store.
+            let dense = Tensor::from_vec(g.to_dense(), (n, f), &Device::Cpu).unwrap();
+            let loss = (vb.as_tensor() * &dense).unwrap().sum_all().unwrap();
+            let store = loss.backward().unwrap();
+            let want = b.grad_norm(&store).unwrap();
+            let empty = (va.as_tensor().detach() * 0.0).unwrap().sum_all().unwrap().backward().unwrap();
+            let deferred = [(va.as_tensor().id(), g)];
+            let got = a.grad_norm_with(&empty, &deferred).unwrap();
+            // The dense entries are rounded to f32 first; the Gram matrices use the exact products.
+            assert!((got - want).abs() < 1e-7 * want, "step {t}: norm {got} vs {want}");
+            assert_eq!(one.install(|| a.grad_norm_with(&empty, &deferred).unwrap()).to_bits(), got.to_bits());
+            a.step_with(&empty, &deferred, 1e-2, 0.7).unwrap();
+            b.step_scaled(&store, 1e-2, 0.7).unwrap();
+            let (pa, pb): (Vec<f32>, Vec<f32>) = (
+                va.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
+                vb.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
+            );
+            assert!(pa.iter().zip(&pb).all(|(x, y)| x.to_bits() == y.to_bits()), "step {t}: weights differ");
+        }
+        let (sa, sb) = (a.state_tensors().unwrap(), b.state_tensors().unwrap());
+        for k in ["m.head.w1.weight", "v.head.w1.weight"] {
+            let (x, y): (Vec<f32>, Vec<f32>) =
+                (sa[k].flatten_all().unwrap().to_vec1().unwrap(), sb[k].flatten_all().unwrap().to_vec1().unwrap());
+            assert!(x.iter().zip(&y).all(|(p, q)| p.to_bits() == q.to_bits()), "{k} differs");
+        }
+        let mut dy = vals(nb * n, 1.0);
+        dy[17] = f32::NAN;
+        let bad = [(va.as_tensor().id(), OuterGrad::new(vals(nb * f, 2.0), dy, nb, f, n).unwrap())];
+        let empty = (va.as_tensor().detach() * 0.0).unwrap().sum_all().unwrap().backward().unwrap();
+        assert!(a.grad_norm_with(&empty, &bad).unwrap().is_nan());
     }
 }

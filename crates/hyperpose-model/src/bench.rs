@@ -117,13 +117,14 @@ pub struct RegionLine {
 /// The step is [`Trainer::train_step`]'s sequence written out here so that the phases it has
 /// no hooks for can be timed: `phase.queries` (drawing the queries), `phase.embedding`,
 /// `phase.trunk_forward`, `phase.head_forward`, `phase.loss` (timed inside
-/// [`Model::loss`]), `phase.backward` (all of `loss.backward()`) and `phase.adam`. The op
+/// [`Model::loss`]), `phase.backward` (all of `loss.backward()`), `phase.grad_norm` and `phase.adam`. The op
 /// regions come from the fused kernels' own [`profile::scope`] guards.
 pub fn train_step_profile(b: &TrainStepBench, kernels: Kernels) -> Result<(Vec<f64>, Vec<RegionLine>)> {
     crate::alloc::tune_allocator();
     let cfg = bench_config(b, kernels);
     let device = crate::train::device_for(&cfg.device)?;
-    let model = Model::new(&cfg.model, &device, cfg.seed)?;
+    let mut model = Model::new(&cfg.model, &device, cfg.seed)?;
+    let deferred = model.defer_hyper_weight_grad();
     let mut adam = Adam::new(model.params().trainable(), AdamConfig::default())?;
     let batch = bench_batch(b);
     let mut step = |i: u64| -> Result<f64> {
@@ -134,7 +135,10 @@ pub fn train_step_profile(b: &TrainStepBench, kernels: Kernels) -> Result<(Vec<f
         let loss = model.loss_klein(&images, &queries, groups, 1.0)?;
         std::hint::black_box(loss.to_scalar::<f32>()?);
         let grads = profile::time("phase.backward", || loss.backward())?;
-        profile::time("phase.adam", || adam.step(&grads, cfg.lr_at(i)))?;
+        let deferred: Vec<_> = deferred.iter().filter_map(|(id, slot)| slot.take().map(|g| (*id, g))).collect();
+        let norm = profile::time("phase.grad_norm", || adam.grad_norm_with(&grads, &deferred))?;
+        std::hint::black_box(norm);
+        profile::time("phase.adam", || adam.step_with(&grads, &deferred, cfg.lr_at(i), 1.0))?;
         Ok(s.elapsed().as_secs_f64())
     };
     step(0)?;

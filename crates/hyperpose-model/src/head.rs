@@ -22,11 +22,12 @@
 //! value ln Q (8.3 for 4096 queries) instead of far above it: the PyTorch reference with
 //! default initialisation starts at ≈ 39 and spends 7 % of its run recovering.
 
-use candle_core::{Result as CResult, Tensor};
+use candle_core::{Result as CResult, Tensor, TensorId};
 use serde::{Deserialize, Serialize};
 
 use crate::config::Kernels;
 use crate::error::Result;
+use crate::ops::outer::DeferredGrad;
 use crate::params::{Init, ParamStore};
 
 /// Which head, and its sizes.
@@ -109,8 +110,17 @@ impl Linear {
     /// [`Linear::forward`] with the fused CPU op for a `[B, in]` input where `kernels`
     /// allows it.
     fn forward_k(&self, x: &Tensor, kernels: Kernels) -> CResult<Tensor> {
+        self.forward_deferred(x, kernels, None)
+    }
+
+    /// [`Linear::forward_k`], leaving the weight's gradient in `slot` where the fused op runs
+    /// ([`crate::ops::mlp::linear_deferred`]).
+    fn forward_deferred(&self, x: &Tensor, kernels: Kernels, slot: Option<&DeferredGrad>) -> CResult<Tensor> {
         if x.rank() == 2 && crate::ops::fused(kernels, x) && crate::ops::fused(kernels, &self.weight) {
-            return crate::ops::mlp::linear(x, &self.weight, &self.bias);
+            return match slot {
+                Some(slot) => crate::ops::mlp::linear_deferred(x, &self.weight, &self.bias, slot),
+                None => crate::ops::mlp::linear(x, &self.weight, &self.bias),
+            };
         }
         self.forward(x)
     }
@@ -180,6 +190,9 @@ impl GeneratedMlp {
 pub struct Head {
     inner: HeadInner,
     kernels: Kernels,
+    /// Where the hyper-layer `head.w1` leaves its weight's gradient, once
+    /// [`Head::defer_weight_grad`] has asked for it.
+    defer_w1: Option<DeferredGrad>,
 }
 
 #[derive(Debug, Clone)]
@@ -224,7 +237,24 @@ impl Head {
                 HeadInner::Ipdf { feat, rot, layers: hidden, out }
             }
         };
-        Ok(Head { inner, kernels })
+        Ok(Head { inner, kernels, defer_w1: None })
+    }
+
+    /// From now on, the hyper-layer `head.w1` (9.4 M weights at the tuned settings) leaves its
+    /// weight's gradient as factors in the returned slot instead of the gradient store, where
+    /// the fused CPU op runs on f32 (`ops::outer`); returns the weight's id with the slot.
+    /// Whoever calls this must take the gradient from the slot after each backward pass and
+    /// hand it to the optimiser (`Adam::step_with`), as the trainer does. `None` (and nothing
+    /// changes) for the IPDF head, other kernels or devices, f64 weights, and CPUs without
+    /// AVX2 and FMA, where writing the gradient out is as fast.
+    pub fn defer_weight_grad(&mut self) -> Option<(TensorId, DeferredGrad)> {
+        let HeadInner::Hyper { w1, .. } = &self.inner else { return None };
+        let fits = crate::ops::fused(self.kernels, &w1.weight) && w1.weight.dtype() == candle_core::DType::F32;
+        if !fits || !crate::ops::outer::fused_adam_available() {
+            return None;
+        }
+        let slot = self.defer_w1.get_or_insert_with(DeferredGrad::new).clone();
+        Some((w1.weight.id(), slot))
     }
 
     /// Which implementation runs the head.
@@ -238,7 +268,7 @@ impl Head {
             HeadInner::Hyper { w1, rest, emb_dim, hidden } => {
                 let b = features.dim(0)?;
                 let k = self.kernels;
-                let gw1 = w1.forward_k(features, k)?.reshape((b, *emb_dim, *hidden))?;
+                let gw1 = w1.forward_deferred(features, k, self.defer_w1.as_ref())?.reshape((b, *emb_dim, *hidden))?;
                 let gb1 = rest[0].forward_k(features, k)?;
                 let gw2 = rest[1].forward_k(features, k)?;
                 let gb2 = rest[2].forward_k(features, k)?;

@@ -99,6 +99,12 @@ impl Model {
         &self.embedding
     }
 
+    /// [`Head::defer_weight_grad`]: from now on the hyper-layer's weight gradient is left in
+    /// the returned slot, for the optimiser to take after each backward pass.
+    pub fn defer_hyper_weight_grad(&mut self) -> Option<(candle_core::TensorId, crate::ops::outer::DeferredGrad)> {
+        self.head.defer_weight_grad()
+    }
+
     /// The device the model runs on.
     pub fn device(&self) -> &Device {
         self.params.device()

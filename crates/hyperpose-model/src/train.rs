@@ -343,6 +343,9 @@ pub struct Trainer {
     /// A loader opened before the run's files were written (so that bad data fails first),
     /// and the step it starts at; [`Trainer::run`] takes it when the step still matches.
     loader: Option<(u64, Loader)>,
+    /// The hyper-layer's weight and the slot where its gradient is left as factors
+    /// ([`Model::defer_hyper_weight_grad`]), taken after each backward pass.
+    deferred: Option<(candle_core::TensorId, crate::ops::outer::DeferredGrad)>,
 }
 
 impl Trainer {
@@ -351,10 +354,13 @@ impl Trainer {
     pub fn new(cfg: TrainConfig) -> Result<Self> {
         cfg.validate(Path::new("<config>"))?;
         let device = device_for(&cfg.device)?;
-        let model = Model::new(&cfg.model, &device, cfg.seed)?;
+        let mut model = Model::new(&cfg.model, &device, cfg.seed)?;
         if let Some(w) = &cfg.backbone_weights {
             model.load_backbone_weights(w)?;
         }
+        // The hyper-layer's 38 MB weight gradient, made inside Adam's update instead of written
+        // out, read for its norm and read again (ops::outer; docs/performance.md).
+        let deferred = model.defer_hyper_weight_grad();
         let mut adam = Adam::new(model.params().trainable(), AdamConfig::default())?;
         adam.set_lr_scale("head.", cfg.head_lr_scale);
         let grid = match cfg.query_mode {
@@ -363,7 +369,7 @@ impl Trainer {
                 Some(HopfGrid::from_size(cfg.queries).map_err(|e| ModelError::Invalid(e.to_string()))?.rotations())
             }
         };
-        Ok(Trainer { cfg, model, adam, step: 0, grid, seconds: 0.0, log_acc: (0.0, 0), loader: None })
+        Ok(Trainer { cfg, model, adam, step: 0, grid, seconds: 0.0, log_acc: (0.0, 0), loader: None, deferred })
     }
 
     /// Restores the last checkpoint of a run folder.
@@ -432,8 +438,9 @@ impl Trainer {
             return Err(ModelError::Invalid(format!("the loss became {value} at step {iteration}")));
         }
         let grads = profile::time("step.backward", || loss.backward())?;
+        let deferred: Vec<_> = self.deferred.iter().filter_map(|(id, slot)| slot.take().map(|g| (*id, g))).collect();
         // One pass over the gradients serves both the fault check and clipping.
-        let norm = profile::time("step.grad_norm", || self.adam.grad_norm(&grads))?;
+        let norm = profile::time("step.grad_norm", || self.adam.grad_norm_with(&grads, &deferred))?;
         if !norm.is_finite() {
             return Err(ModelError::Invalid(format!(
                 "the gradient norm became {norm} at step {iteration} (loss {value:.6})"
@@ -444,7 +451,7 @@ impl Trainer {
             _ => 1.0,
         };
         let lr = self.cfg.lr_at(self.step);
-        profile::time("step.adam", || self.adam.step_scaled(&grads, lr, scale))?;
+        profile::time("step.adam", || self.adam.step_with(&grads, &deferred, lr, scale))?;
         self.step += 1;
         Ok(value)
     }
@@ -799,5 +806,58 @@ mod tests {
         want[usize::from(Shape::Icosa.label())] = 3;
         want[usize::from(Shape::Tet.label())] = 2;
         assert_eq!(label_repeats(&cfg), want);
+    }
+
+    /// The trainer takes the hyper-layer's weight gradient from its slot (where the CPU has
+    /// AVX2 and FMA) and steps as a trainer whose model writes it out: the same losses, and
+    /// weights equal but for the rounding of the gradient's sums (gemm's order against the
+    /// kernel's), after three steps with clipping on.
+    #[test]
+    fn deferred_weight_gradient_trains_as_the_dense_one() {
+        use crate::config::ModelConfig;
+        use crate::head::HeadConfig;
+        let cfg = TrainConfig {
+            model: ModelConfig { backbone_width: 8, head: HeadConfig::Hyper { hidden: 16 }, ..ModelConfig::default() },
+            batch_size: 3,
+            image_size: 32,
+            queries: 64,
+            query_mode: QueryMode::Klein,
+            grad_clip: Some(0.5),
+            iterations: 100,
+            ..TrainConfig::default()
+        };
+        let mut deferred = Trainer::new(cfg.clone()).unwrap();
+        assert_eq!(deferred.deferred.is_some(), crate::ops::outer::fused_adam_available());
+        let mut dense = Trainer::new(cfg.clone()).unwrap();
+        dense.model = Model::new(&cfg.model, &Device::Cpu, cfg.seed).unwrap();
+        dense.adam = Adam::new(dense.model.params().trainable(), AdamConfig::default()).unwrap();
+        dense.adam.set_lr_scale("head.", cfg.head_lr_scale);
+        dense.deferred = None;
+        let n = 3 * 3 * 32 * 32;
+        let batch = Batch {
+            images: (0..n).map(|i| ((i as u64 * 2_654_435_761) % 1000) as f32 / 1000.0).collect(),
+            batch_size: 3,
+            height: 32,
+            width: 32,
+            rotations: so3_grid::uniform_rotations(5, 3).iter().map(so3_grid::to_row_major_f32).collect(),
+            labels: vec![0; 3],
+        };
+        for step in 0..3 {
+            let (a, b) = (deferred.train_step(&batch).unwrap(), dense.train_step(&batch).unwrap());
+            assert!((a - b).abs() <= 1e-5 * b.abs(), "step {step}: loss {a} against {b}");
+        }
+        let mut worst = 0f64;
+        for (name, p) in dense.model.params().iter() {
+            let q = &deferred.model.params().get(name).unwrap().var;
+            let d = (p.var.as_tensor() - q.as_tensor()).unwrap().abs().unwrap().max_all().unwrap();
+            worst = worst.max(d.to_dtype(candle_core::DType::F64).unwrap().to_scalar::<f64>().unwrap());
+        }
+        // Adam moves each weight by about lr per step; rounding differences stay far below it.
+        assert!(worst < 1e-2 * cfg.lr, "weights apart by {worst}");
+        let w1 = deferred.model.params().get("head.w1.weight").unwrap().var.as_tensor().clone();
+        let start = Model::new(&cfg.model, &Device::Cpu, cfg.seed).unwrap();
+        let moved = (&w1 - start.params().get("head.w1.weight").unwrap().var.as_tensor()).unwrap().abs().unwrap();
+        let moved = moved.max_all().unwrap().to_scalar::<f32>().unwrap();
+        assert!(moved > (0.5 * cfg.lr * cfg.head_lr_scale) as f32, "the hyper-layer did not train ({moved})");
     }
 }

@@ -590,3 +590,26 @@ fn weighted_loss_is_the_loss_of_repeated_negatives() {
         assert!(e.contains("negative_weight must be positive"), "{e}");
     }
 }
+
+/// The hyper-layer defers its weight gradient only where the fused f32 kernels and the AVX2
+/// update run: never for the IPDF head, candle's kernels or f64 weights.
+#[test]
+fn only_the_fused_f32_hyper_layer_defers_its_weight_gradient() {
+    use hyperpose_model::{Kernels, Precision};
+    let dev = Device::Cpu;
+    let hyper = ModelConfig { backbone_width: 8, ..small(HeadConfig::Hyper { hidden: 8 }, EmbeddingConfig::default()) };
+    let mut m = Model::new(&hyper, &dev, 0).unwrap();
+    let got = m.defer_hyper_weight_grad();
+    assert_eq!(got.is_some(), hyperpose_model::ops::outer::fused_adam_available());
+    if let Some((id, _)) = got {
+        assert_eq!(id, m.params().get("head.w1.weight").unwrap().var.as_tensor().id());
+    }
+    for cfg in [
+        ModelConfig { head: HeadConfig::Ipdf { width: 8, layers: 1 }, ..hyper.clone() },
+        ModelConfig { kernels: Kernels::Candle, ..hyper.clone() },
+        ModelConfig { precision: Precision::F64, ..hyper.clone() },
+    ] {
+        let mut m = Model::new(&cfg, &dev, 0).unwrap();
+        assert!(m.defer_hyper_weight_grad().is_none(), "{cfg:?}");
+    }
+}

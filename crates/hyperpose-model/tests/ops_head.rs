@@ -282,6 +282,46 @@ fn linear_matches_candle_and_finite_differences() {
     assert!(err.contains("do not fit"), "{err}");
 }
 
+/// The hyper-layer with its weight gradient deferred: the same output, the same gradients
+/// for the input and the bias, none for the weight in the store, and in the slot the factors
+/// of the weight gradient that [`linear`] returns (f32); f64 keeps all three in the store.
+#[test]
+fn deferred_linear_leaves_the_weight_gradient_in_its_slot() {
+    use hyperpose_model::ops::mlp::{linear, linear_deferred};
+    use hyperpose_model::ops::outer::DeferredGrad;
+    let dev = Device::Cpu;
+    for (i, &(b, f, n)) in [(1, 1, 1), (3, 7, 513), (16, 64, 1100)].iter().enumerate() {
+        let s = 6000 + 10 * i as u64;
+        let t = |v: Vec<f64>, shape: &[usize]| Tensor::from_vec(v, shape, &dev).unwrap().to_dtype(DType::F32).unwrap();
+        let x = Var::from_tensor(&t(values(b * f, s, 1.0), &[b, f])).unwrap();
+        let w = Var::from_tensor(&t(values(n * f, s + 1, 0.3), &[n, f])).unwrap();
+        let bias = Var::from_tensor(&t(values(n, s + 2, 0.3), &[n])).unwrap();
+        let c = t(values(b * n, s + 3, 1.0), &[b, n]);
+        let slot = DeferredGrad::new();
+        let yd = linear_deferred(x.as_tensor(), w.as_tensor(), bias.as_tensor(), &slot).unwrap();
+        let gd = (&yd * &c).unwrap().sum_all().unwrap().backward().unwrap();
+        let y = linear(x.as_tensor(), w.as_tensor(), bias.as_tensor()).unwrap();
+        let g = (&y * &c).unwrap().sum_all().unwrap().backward().unwrap();
+        assert_eq!(flat(&yd), flat(&y));
+        assert!(gd.get(w.as_tensor()).is_none(), "the weight's gradient went to the store");
+        for v in [x.as_tensor(), bias.as_tensor()] {
+            assert_eq!(flat(gd.get(v).unwrap()), flat(g.get(v).unwrap()));
+        }
+        let outer = slot.take().expect("the backward pass filled the slot");
+        assert_eq!(outer.shape(), (n, f));
+        let dense: Vec<f64> = outer.to_dense().iter().map(|&v| f64::from(v)).collect();
+        let e = rel_err(&dense, &flat(g.get(w.as_tensor()).unwrap()), 1e-3);
+        assert!(e < 1e-6, "B={b} F={f} N={n}: deferred weight gradient error {e:e}");
+    }
+    // f64: nothing deferred.
+    let x = Var::from_tensor(&Tensor::from_vec(values(6, 1, 1.0), (2, 3), &dev).unwrap()).unwrap();
+    let w = Var::from_tensor(&Tensor::from_vec(values(12, 2, 1.0), (4, 3), &dev).unwrap()).unwrap();
+    let bias = Tensor::zeros(4, DType::F64, &dev).unwrap();
+    let slot = DeferredGrad::new();
+    let g = linear_deferred(x.as_tensor(), w.as_tensor(), &bias, &slot).unwrap().sum_all().unwrap().backward().unwrap();
+    assert!(g.get(w.as_tensor()).is_some() && slot.take().is_none());
+}
+
 /// candle's reference for [`dense`]: `act(x wᵀ + bias_b)`.
 fn dense_reference(x: &Tensor, w: &Tensor, bias: &Tensor, relu: bool) -> Tensor {
     let (b, _, i) = x.dims3().unwrap();

@@ -27,6 +27,7 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Result as CResult, Shape, Tenso
 use rayon::prelude::*;
 
 use super::gemm::{self, SendPtr};
+use super::outer::{DeferredGrad, OuterGrad};
 use super::profile;
 use super::storage::with_slice;
 
@@ -427,6 +428,19 @@ const LINEAR_ROWS: usize = 512;
 /// blocks of `N` on rayon threads, in the weight's own layout, and `x` gets none when it is a
 /// constant. The forward runs an AVX2 kernel on f32 where the CPU has one (`ops/skinny.rs`).
 pub fn linear(x: &Tensor, w: &Tensor, bias: &Tensor) -> CResult<Tensor> {
+    linear_op(x, w, bias, None)
+}
+
+/// [`linear`] whose backward pass, on f32, leaves the weight's gradient in `slot` as its two
+/// factors ([`OuterGrad`]) instead of returning it: the weight then has no entry in the
+/// gradient store, and the optimiser takes it from the slot (`Adam::step_with`). The bias'
+/// gradient and `x`'s are returned as [`linear`] returns them; on f64 all three are.
+pub fn linear_deferred(x: &Tensor, w: &Tensor, bias: &Tensor, slot: &DeferredGrad) -> CResult<Tensor> {
+    let defer = (w.dtype() == candle_core::DType::F32).then(|| slot.clone());
+    linear_op(x, w, bias, defer)
+}
+
+fn linear_op(x: &Tensor, w: &Tensor, bias: &Tensor, defer: Option<DeferredGrad>) -> CResult<Tensor> {
     let (b, f) = x.dims2()?;
     let (n, wf) = w.dims2()?;
     if wf != f || bias.dims() != [n] {
@@ -438,17 +452,24 @@ pub fn linear(x: &Tensor, w: &Tensor, bias: &Tensor) -> CResult<Tensor> {
         );
     }
     let (x, w, bias) = (x.contiguous()?, w.contiguous()?, bias.contiguous()?);
-    x.apply_op3(&w, &bias, LinearOp { b, f, n })
+    x.apply_op3(&w, &bias, LinearOp { b, f, n, defer })
 }
 
-/// (∂x if wanted, ∂w, ∂bias).
-type LinearGrads<T> = (Option<Vec<T>>, Vec<T>, Vec<T>);
+/// (∂x if wanted, ∂w if wanted, ∂bias).
+type LinearGrads<T> = (Option<Vec<T>>, Option<Vec<T>>, Vec<T>);
 
 struct LinearOp {
     b: usize,
     f: usize,
     n: usize,
+    /// Where the backward leaves the weight's gradient as factors ([`linear_deferred`]).
+    defer: Option<DeferredGrad>,
 }
+
+/// Weight rows per call of the AVX2 input-gradient kernel: a 16-column strip of 128 rows
+/// (8 KB) stays in L1 while both groups of eight images read it.
+#[cfg(target_arch = "x86_64")]
+const DX_ROWS: usize = 128;
 
 /// What [`LinearOp`]'s forward hands its AVX2 kernel (`super::skinny`): the images transposed
 /// and padded, and the weight and bias as f32.
@@ -544,46 +565,53 @@ impl LinearOp {
         y
     }
 
-    /// (∂x if wanted, ∂w, ∂bias) of `dy [B, N]`.
-    fn backward<T: WithDType>(&self, x: &[T], w: &[T], dy: &[T], want_dx: bool) -> LinearGrads<T> {
+    /// (∂x if wanted, ∂w if wanted, ∂bias) of `dy [B, N]`.
+    fn backward<T: WithDType>(&self, x: &[T], w: &[T], dy: &[T], want_dx: bool, want_dw: bool) -> LinearGrads<T> {
         let (nb, f, n) = (self.b, self.f, self.n);
         let zero = T::from_f64(0.0);
         let one = T::from_f64(1.0);
         if nb == 0 {
             // An empty batch: the gemms below would have no products to write ∂w with.
-            return (want_dx.then(Vec::new), vec![zero; n * f], vec![zero; n]);
+            return (want_dx.then(Vec::new), want_dw.then(|| vec![zero; n * f]), vec![zero; n]);
         }
         // Not zeroed first: each task's gemm overwrites its rows of ∂w, and a 20 MB memset on
         // one thread cost more than the gemms that follow it.
-        let mut dw: Vec<T> = Vec::with_capacity(n * f);
+        let mut dw: Vec<T> = Vec::with_capacity(if want_dw { n * f } else { 0 });
+        let dwp = SendPtr(dw.as_mut_ptr());
         let mut db = vec![zero; n];
-        let partial_dx: Vec<Vec<T>> = dw.spare_capacity_mut()[..n * f]
-            .par_chunks_mut(LINEAR_ROWS * f)
-            .zip(db.par_chunks_mut(LINEAR_ROWS))
+        // ∂x by the AVX2 kernel where it applies (f32, AVX2 and FMA): gemm packs each block of
+        // the weight before reading it, a second pass over the 38 MB.
+        #[cfg(target_arch = "x86_64")]
+        let avx2_dx = want_dx && T::DTYPE == candle_core::DType::F32 && super::skinny::available();
+        let partial_dx: Vec<Vec<T>> = db
+            .par_chunks_mut(LINEAR_ROWS)
             .enumerate()
-            .map(|(c, (dw, db))| {
+            .map(|(c, db)| {
+                let dwp = &dwp;
                 let n0 = c * LINEAR_ROWS;
                 let len = db.len();
-                // SAFETY: dw is len×f, every element written (not read: no accumulation);
-                // dyᵀ's rows n0..n0+len are dy's columns (row stride 1, column stride n); x
-                // is nb×f.
-                unsafe {
-                    gemm::single(
-                        len,
-                        f,
-                        nb,
-                        dw.as_mut_ptr().cast::<T>(),
-                        f as isize,
-                        dy.as_ptr().add(n0),
-                        1,
-                        n as isize,
-                        x.as_ptr(),
-                        f as isize,
-                        1,
-                        false,
-                        one,
-                    )
-                };
+                if want_dw {
+                    // SAFETY: rows n0..n0+len of dw (len×f) are written by this task only, every
+                    // element (no accumulation); dyᵀ's rows n0..n0+len are dy's columns (row
+                    // stride 1, column stride n); x is nb×f.
+                    unsafe {
+                        gemm::single(
+                            len,
+                            f,
+                            nb,
+                            dwp.ptr().add(n0 * f),
+                            f as isize,
+                            dy.as_ptr().add(n0),
+                            1,
+                            n as isize,
+                            x.as_ptr(),
+                            f as isize,
+                            1,
+                            false,
+                            one,
+                        )
+                    };
+                }
                 for (j, d) in db.iter_mut().enumerate() {
                     let mut s = zero;
                     for r in 0..nb {
@@ -595,6 +623,28 @@ impl LinearOp {
                     return Vec::new();
                 }
                 let mut dx = vec![zero; nb * f];
+                #[cfg(target_arch = "x86_64")]
+                if avx2_dx {
+                    // SAFETY: T is f32 (checked above), so the slices are f32 slices.
+                    let f32s = |s: &[T]| unsafe { std::slice::from_raw_parts(s.as_ptr().cast::<f32>(), s.len()) };
+                    let (dy, w) = (f32s(dy), f32s(w));
+                    // SAFETY: as above, for the output.
+                    let dxf = unsafe { std::slice::from_raw_parts_mut(dx.as_mut_ptr().cast::<f32>(), dx.len()) };
+                    let nbp = super::skinny::input_grad_stride(nb);
+                    let mut dyt = vec![0.0f32; DX_ROWS * nbp];
+                    for s0 in (0..len).step_by(DX_ROWS) {
+                        let sl = DX_ROWS.min(len - s0);
+                        for jj in 0..sl {
+                            for b in 0..nb {
+                                dyt[jj * nbp + b] = dy[b * n + n0 + s0 + jj];
+                            }
+                        }
+                        let wb = &w[(n0 + s0) * f..(n0 + s0 + sl) * f];
+                        // SAFETY: AVX2/FMA checked; dyt holds sl×nbp values, wb sl×f, dx nb×f.
+                        unsafe { super::skinny::input_grad(&dyt, nb, nbp, wb, sl, f, dxf, s0 > 0) };
+                    }
+                    return dx;
+                }
                 // SAFETY: dx is nb×f; dy[:, n0..n0+len] (row stride n) and w's rows
                 // n0..n0+len (len×f) are in bounds.
                 unsafe {
@@ -617,8 +667,10 @@ impl LinearOp {
                 dx
             })
             .collect();
-        // SAFETY: the chunks cover 0..n·f, and each task's gemm wrote all of its chunk.
-        unsafe { dw.set_len(n * f) };
+        if want_dw {
+            // SAFETY: the tasks covered rows 0..n, and each task's gemm wrote all of its rows.
+            unsafe { dw.set_len(n * f) };
+        }
         let dx = want_dx.then(|| {
             let mut dx = vec![zero; nb * f];
             for p in &partial_dx {
@@ -626,7 +678,7 @@ impl LinearOp {
             }
             dx
         });
-        (dx, dw, db)
+        (dx, want_dw.then_some(dw), db)
     }
 }
 
@@ -665,28 +717,35 @@ impl CustomOp3 for LinearOp {
     ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
         let _g = profile::scope("head.linear.bwd");
         let want_dx = x.track_op();
+        // The weight's gradient is left as factors on f32 ([`linear_deferred`]).
+        let defer = self.defer.as_ref().filter(|_| w.dtype() == candle_core::DType::F32);
         fn run<T: WithDType>(
             op: &LinearOp,
             x: &Tensor,
             w: &Tensor,
             grad: &Tensor,
             want_dx: bool,
+            want_dw: bool,
         ) -> CResult<LinearGrads<T>> {
             with_slice::<T, _>(x, "fused op backward", |x| {
                 with_slice::<T, _>(w, "fused op backward", |w| {
-                    with_slice::<T, _>(grad, "fused op backward", |g| Ok(op.backward(x, w, g, want_dx)))
+                    with_slice::<T, _>(grad, "fused op backward", |g| Ok(op.backward(x, w, g, want_dx, want_dw)))
                 })
             })
         }
         let dev = w.device();
         macro_rules! finish {
             ($t:ty) => {{
-                let (dx, dw, db) = run::<$t>(self, x, w, grad, want_dx)?;
+                let (dx, dw, db) = run::<$t>(self, x, w, grad, want_dx, defer.is_none())?;
                 let dx = match dx {
                     Some(v) => Some(Tensor::from_vec(v, x.shape(), dev)?),
                     None => None,
                 };
-                (dx, Tensor::from_vec(dw, w.shape(), dev)?, Tensor::from_vec(db, bias.shape(), dev)?)
+                let dw = match dw {
+                    Some(v) => Some(Tensor::from_vec(v, w.shape(), dev)?),
+                    None => None,
+                };
+                (dx, dw, Tensor::from_vec(db, bias.shape(), dev)?)
             }};
         }
         let (dx, dw, db) = match w.dtype() {
@@ -694,6 +753,13 @@ impl CustomOp3 for LinearOp {
             candle_core::DType::F64 => finish!(f64),
             d => candle_core::bail!("fused linear: f32 or f64 only, got {d:?}"),
         };
-        Ok((dx, Some(dw), Some(db)))
+        if let Some(slot) = defer {
+            let x = x.flatten_all()?.to_vec1::<f32>()?;
+            let dy = grad.flatten_all()?.to_vec1::<f32>()?;
+            let g = OuterGrad::new(x, dy, self.b, self.f, self.n)
+                .ok_or_else(|| candle_core::Error::Msg("fused linear: gradient factors of the wrong length".into()))?;
+            slot.put(g);
+        }
+        Ok((dx, dw, Some(db)))
     }
 }

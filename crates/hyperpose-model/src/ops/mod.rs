@@ -23,6 +23,7 @@ pub(crate) mod gemm;
 pub mod klein;
 pub mod maxpool;
 pub mod mlp;
+pub mod outer;
 pub mod profile;
 #[cfg(target_arch = "x86_64")]
 mod skinny;

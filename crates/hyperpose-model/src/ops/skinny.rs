@@ -25,6 +25,11 @@ pub(crate) fn available() -> bool {
     is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
 }
 
+/// Weight rows per tile of [`forward`]: six rows by sixteen images are twelve accumulators,
+/// enough to hide the fused multiply-add's latency, where four rows' eight left some of it
+/// showing.
+const FORWARD_R: usize = 6;
+
 /// `acc[v][r]` = lanes `8v..8v+8` of the images' products with weight row `r`, summed over `k`
 /// in order.
 #[inline(always)]
@@ -39,6 +44,10 @@ unsafe fn forward_tile<const R: usize, const V: usize>(
         let mut xv = [_mm256_setzero_ps(); V];
         for v in 0..V {
             xv[v] = _mm256_loadu_ps(xt.add(k * nbp + 8 * v));
+        }
+        // The next tile's rows, a line every other step, while this tile's are read.
+        if k % 2 == 0 && k * 8 < R * f {
+            _mm_prefetch::<_MM_HINT_T0>(w.wrapping_add(R * f + k * 8).cast::<i8>());
         }
         for r in 0..R {
             let s = _mm256_broadcast_ss(&*w.add(r * f + k));
@@ -75,17 +84,17 @@ pub(crate) unsafe fn forward(
     debug_assert!(nbp % 8 == 0 && nbp >= nb && xt.len() >= f * nbp && w.len() >= len * f && bias.len() >= len);
     let (xt, w) = (xt.as_ptr(), w.as_ptr());
     // One tile's results, image-major per row: row r's images at r·16..r·16+16.
-    let mut out = [0.0f32; 4 * 16];
+    let mut out = [0.0f32; FORWARD_R * 16];
     let mut j = 0;
     while j < len {
-        let rows = (len - j).min(4);
+        let rows = (len - j).min(FORWARD_R);
         let mut b0 = 0;
         while b0 < nb {
             let vs = ((nbp - b0) / 8).min(2);
-            if rows == 4 && vs == 2 {
-                let acc = forward_tile::<4, 2>(xt.add(b0), nbp, f, w.add(j * f));
+            if rows == FORWARD_R && vs == 2 {
+                let acc = forward_tile::<FORWARD_R, 2>(xt.add(b0), nbp, f, w.add(j * f));
                 for v in 0..2 {
-                    for r in 0..4 {
+                    for r in 0..FORWARD_R {
                         _mm256_storeu_ps(out.as_mut_ptr().add(r * 16 + 8 * v), acc[v][r]);
                     }
                 }
@@ -105,6 +114,177 @@ pub(crate) unsafe fn forward(
             b0 += 8 * vs;
         }
         j += rows;
+    }
+}
+
+/// `acc[r][c]` = lanes `8c..8c + 8` of the weight gradient's row `r` from the first of `dyt`,
+/// `Σ_b dyt[r, b]·x[b, ·]`, summed over `b` in order, one fused multiply-add at a time.
+#[inline(always)]
+unsafe fn outer_tile<const R: usize, const C: usize>(
+    dyt: *const f32,
+    nbp: usize,
+    x: *const f32,
+    f: usize,
+    nb: usize,
+) -> [[__m256; C]; R] {
+    let mut acc = [[_mm256_setzero_ps(); C]; R];
+    for b in 0..nb {
+        let mut xv = [_mm256_setzero_ps(); C];
+        for c in 0..C {
+            xv[c] = _mm256_loadu_ps(x.add(b * f + 8 * c));
+        }
+        for r in 0..R {
+            let s = _mm256_broadcast_ss(&*dyt.add(r * nbp + b));
+            for c in 0..C {
+                acc[r][c] = _mm256_fmadd_ps(xv[c], s, acc[r][c]);
+            }
+        }
+    }
+    acc
+}
+
+/// Weight rows per tile of [`outer_rows`]: six rows by sixteen columns are twelve
+/// accumulators, enough to hide the fused multiply-add's latency (eight, in tiles of four
+/// rows, left a third of it showing).
+const OUTER_R: usize = 6;
+
+/// Rows of the weight gradient `dyᵀ·x` (`x [nb×f]`) into `g` (`rows·f` values), from
+/// those rows' `dy` given transposed (`dyt [rows×nbp]`, as [`transpose_padded`] makes it,
+/// so that a tile's sixteen images are one cache line: `dy`'s own rows, 147 KB apart, all fell
+/// in one L1 set), each element `Σ_b dy[b, j]·x[b, k]` summed over `b` in order, one fused
+/// multiply-add at a time (`tests::outer_rows_sum_in_order_with_fused_multiply_adds`).
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA ([`available`]); `dyt` holds `rows·nbp` values with
+/// `nbp ≥ nb`, `x` `nb·f` and `g` `rows·f`.
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn outer_rows(dyt: &[f32], nbp: usize, x: &[f32], nb: usize, f: usize, g: &mut [f32]) {
+    let rows = g.len() / f.max(1);
+    debug_assert!(nbp >= nb && dyt.len() >= rows * nbp && x.len() >= nb * f && rows * f == g.len());
+    let (dyp, xp, gp) = (dyt.as_ptr(), x.as_ptr(), g.as_mut_ptr());
+    let kv = f / 16 * 16;
+    let mut j = 0;
+    while j < rows {
+        let r = (rows - j).min(OUTER_R);
+        let mut k = 0;
+        while k < kv {
+            if r == OUTER_R {
+                let acc = outer_tile::<OUTER_R, 2>(dyp.add(j * nbp), nbp, xp.add(k), f, nb);
+                for rr in 0..OUTER_R {
+                    for cc in 0..2 {
+                        _mm256_storeu_ps(gp.add((j + rr) * f + k + 8 * cc), acc[rr][cc]);
+                    }
+                }
+            } else {
+                for rr in 0..r {
+                    let acc = outer_tile::<1, 2>(dyp.add((j + rr) * nbp), nbp, xp.add(k), f, nb);
+                    for cc in 0..2 {
+                        _mm256_storeu_ps(gp.add((j + rr) * f + k + 8 * cc), acc[0][cc]);
+                    }
+                }
+            }
+            k += 16;
+        }
+        for rr in 0..r {
+            for kk in kv..f {
+                *gp.add((j + rr) * f + kk) =
+                    (0..nb).fold(0.0f32, |acc, b| (*dyp.add((j + rr) * nbp + b)).mul_add(*xp.add(b * f + kk), acc));
+            }
+        }
+        j += r;
+    }
+}
+
+/// Images per tile of [`input_grad`]: six images by sixteen columns are twelve accumulators
+/// and two weight vectors, fourteen of the sixteen registers (eight images spilled).
+pub(crate) const INPUT_GRAD_IMAGES: usize = 6;
+
+/// `nb` rounded up to whole tiles of [`input_grad`]: the row length of its `dyt`.
+pub(crate) fn input_grad_stride(nb: usize) -> usize {
+    nb.div_ceil(INPUT_GRAD_IMAGES) * INPUT_GRAD_IMAGES
+}
+
+/// `dx[b, k] (+)= Σ_j dy[b, j]·w[j, k]` over the `len` rows of a block of `w` (`[len×f]`):
+/// `dyt` is the block's `dy` transposed, each row zero-padded to `nbp` =
+/// [`input_grad_stride`]`(nb)` values (`[len×nbp]`), and `dx` is `[nb×f]`. Each sum starts
+/// from `dx`'s value when `accumulate` holds (from 0 otherwise) and runs over `j` in order, one
+/// fused multiply-add at a time (`tests::input_grad_sums_in_order_with_fused_multiply_adds`),
+/// so that consecutive blocks, accumulated, sum as one block would.
+///
+/// # Safety
+/// The CPU must support AVX2 and FMA ([`available`]); `nbp` is `input_grad_stride(nb)`, `dyt`
+/// holds `len·nbp` values, `w` `len·f` and `dx` `nb·f`.
+#[allow(clippy::too_many_arguments)]
+#[target_feature(enable = "avx2,fma")]
+pub(crate) unsafe fn input_grad(
+    dyt: &[f32],
+    nb: usize,
+    nbp: usize,
+    w: &[f32],
+    len: usize,
+    f: usize,
+    dx: &mut [f32],
+    accumulate: bool,
+) {
+    const G: usize = INPUT_GRAD_IMAGES;
+    debug_assert!(nbp == input_grad_stride(nb) && dyt.len() >= len * nbp && w.len() >= len * f && dx.len() >= nb * f);
+    let (dyt, w) = (dyt.as_ptr(), w.as_ptr());
+    let kv = f / 16 * 16;
+    // One tile's results: G images by sixteen columns.
+    let mut out = [0.0f32; G * 16];
+    let mut ahead = 0;
+    let mut b0 = 0;
+    while b0 < nb {
+        let live = G.min(nb - b0);
+        let mut k = 0;
+        while k < kv {
+            for bb in 0..G {
+                let row = &mut out[bb * 16..bb * 16 + 16];
+                if accumulate && bb < live {
+                    row.copy_from_slice(&dx[(b0 + bb) * f + k..(b0 + bb) * f + k + 16]);
+                } else {
+                    row.fill(0.0);
+                }
+            }
+            let mut acc = [[_mm256_setzero_ps(); 2]; G];
+            for bb in 0..G {
+                for cc in 0..2 {
+                    acc[bb][cc] = _mm256_loadu_ps(out.as_ptr().add(bb * 16 + 8 * cc));
+                }
+            }
+            for j in 0..len {
+                let wv = [_mm256_loadu_ps(w.add(j * f + k)), _mm256_loadu_ps(w.add(j * f + k + 8))];
+                // The block after this one, a line per step, in order: the strips read this
+                // block a kilobyte apart, which the hardware prefetched late.
+                if ahead < len * f {
+                    _mm_prefetch::<_MM_HINT_T1>(w.wrapping_add(len * f + ahead).cast::<i8>());
+                    ahead += 16;
+                }
+                for bb in 0..G {
+                    let s = _mm256_broadcast_ss(&*dyt.add(j * nbp + b0 + bb));
+                    for cc in 0..2 {
+                        acc[bb][cc] = _mm256_fmadd_ps(wv[cc], s, acc[bb][cc]);
+                    }
+                }
+            }
+            for bb in 0..G {
+                for cc in 0..2 {
+                    _mm256_storeu_ps(out.as_mut_ptr().add(bb * 16 + 8 * cc), acc[bb][cc]);
+                }
+            }
+            for bb in 0..live {
+                dx[(b0 + bb) * f + k..(b0 + bb) * f + k + 16].copy_from_slice(&out[bb * 16..bb * 16 + 16]);
+            }
+            k += 16;
+        }
+        for bb in 0..live {
+            for kk in kv..f {
+                let d = &mut dx[(b0 + bb) * f + kk];
+                let start = if accumulate { *d } else { 0.0 };
+                *d = (0..len).fold(start, |acc, j| (*dyt.add(j * nbp + b0 + bb)).mul_add(*w.add(j * f + kk), acc));
+            }
+        }
+        b0 += G;
     }
 }
 
@@ -173,5 +353,92 @@ mod tests {
             }
         }
         assert_eq!(cases, 7 * 7 * 7);
+    }
+
+    /// Every tile and tail of the weight-gradient kernel (1–17 images, widths 1–256, 1–13
+    /// rows) against the sum it claims: over the images in order, one fused multiply-add at a
+    /// time. Equal to the bit.
+    #[test]
+    fn outer_rows_sum_in_order_with_fused_multiply_adds() {
+        if !available() {
+            eprintln!("skipped: no AVX2/FMA on this CPU");
+            return;
+        }
+        for &nb in &[1usize, 2, 5, 8, 16, 17] {
+            for &f in &[1usize, 7, 16, 37, 256] {
+                for &rows in &[1usize, 5, 6, 7, 13] {
+                    let seed = (nb * 10000 + f * 10 + rows) as u64;
+                    let x = values(nb * f, seed);
+                    let dy = values(rows * nb, seed + 1); // dyt [rows × nb], read as dy's columns
+                    let nbp = nb + 3; // any stride of at least nb
+                    let mut dyt = vec![f32::NAN; rows * nbp];
+                    for r in 0..rows {
+                        dyt[r * nbp..r * nbp + nb].copy_from_slice(&dy[r * nb..(r + 1) * nb]);
+                    }
+                    let mut g = vec![f32::NAN; rows * f];
+                    // SAFETY: AVX2/FMA checked above; the buffers have the documented sizes.
+                    unsafe { outer_rows(&dyt, nbp, &x, nb, f, &mut g) };
+                    for r in 0..rows {
+                        for k in 0..f {
+                            let want = (0..nb).fold(0.0f32, |acc, b| dy[r * nb + b].mul_add(x[b * f + k], acc));
+                            let got = g[r * f + k];
+                            assert_eq!(got.to_bits(), want.to_bits(), "nb={nb} f={f} rows={rows} r={r} k={k}");
+                        }
+                    }
+                }
+            }
+        }
+    }
+
+    /// The input-gradient kernel (1–17 images, widths 1–256, 1–130 rows), from zero and
+    /// accumulated onto earlier values, against the in-order sum of fused multiply-adds it
+    /// claims; two blocks accumulated equal one block of both, to the bit.
+    #[test]
+    fn input_grad_sums_in_order_with_fused_multiply_adds() {
+        if !available() {
+            eprintln!("skipped: no AVX2/FMA on this CPU");
+            return;
+        }
+        for &nb in &[1usize, 5, 6, 7, 16, 17] {
+            for &f in &[1usize, 9, 16, 40, 256] {
+                for &len in &[1usize, 3, 130] {
+                    let seed = (nb * 10000 + f * 10 + len) as u64;
+                    let w = values(len * f, seed);
+                    let dy = values(nb * len, seed + 1); // [nb × len]
+                    let nbp = input_grad_stride(nb);
+                    let mut dyt = vec![0.0f32; len * nbp];
+                    for j in 0..len {
+                        for b in 0..nb {
+                            dyt[j * nbp + b] = dy[b * len + j];
+                        }
+                    }
+                    let start = values(nb * f, seed + 2);
+                    for accumulate in [false, true] {
+                        let mut dx = start.clone();
+                        // SAFETY: AVX2/FMA checked above; the buffers have the documented sizes.
+                        unsafe { input_grad(&dyt, nb, nbp, &w, len, f, &mut dx, accumulate) };
+                        for b in 0..nb {
+                            for k in 0..f {
+                                let s0 = if accumulate { start[b * f + k] } else { 0.0 };
+                                let want = (0..len).fold(s0, |acc, j| dy[b * len + j].mul_add(w[j * f + k], acc));
+                                let got = dx[b * f + k];
+                                assert_eq!(got.to_bits(), want.to_bits(), "nb={nb} f={f} len={len} acc={accumulate}");
+                            }
+                        }
+                    }
+                    if len > 1 {
+                        // The first row, then the rest accumulated, against all rows at once.
+                        let (mut split, mut whole) = (vec![0.0f32; nb * f], vec![0.0f32; nb * f]);
+                        // SAFETY: as above; the sub-blocks are rows 0..1 and 1..len.
+                        unsafe {
+                            input_grad(&dyt[..nbp], nb, nbp, &w[..f], 1, f, &mut split, false);
+                            input_grad(&dyt[nbp..], nb, nbp, &w[f..], len - 1, f, &mut split, true);
+                            input_grad(&dyt, nb, nbp, &w, len, f, &mut whole, false);
+                        }
+                        assert!(split.iter().zip(&whole).all(|(a, b)| a.to_bits() == b.to_bits()), "nb={nb} f={f}");
+                    }
+                }
+            }
+        }
     }
 }
