@@ -10,6 +10,11 @@
 //! [`Adam::grad_norm`] gives the global gradient norm that training checks for NaN/∞ and
 //! clips with; [`Adam::step_scaled`] folds the clipping factor into the fused update.
 //!
+//! A layer may leave its weight's gradient as the two factors of an outer product instead of
+//! in the gradient store (the hyper-layer, [`crate::ops::outer`]): [`Adam::grad_norm_with`]
+//! and [`Adam::step_with`] take those too, make each gradient element inside the update and
+//! move the weight exactly as the written-out gradient would.
+//!
 //! # Reduction order
 //!
 //! The update is elementwise, so rayon's chunking cannot change it. The gradient norm is a

@@ -9,6 +9,9 @@
 //! (convolution, batch norm, max pool) and `tests/ops_head.rs` (generated MLP, hyper-layer
 //! linear, IPDF dense layers).
 //!
+//! [`outer`] is the exception to "the exact gradient in the store": the hyper-layer's weight
+//! gradient can be left as its two factors, for Adam to form inside its update.
+//!
 //! They apply to f32 and f64 tensors on the CPU when the model's [`Kernels`] is `Fused`; everywhere
 //! else (CUDA, [`Kernels::Candle`]) the layers use candle's own ops.
 
