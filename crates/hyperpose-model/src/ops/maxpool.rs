@@ -58,12 +58,12 @@ impl MaxPoolOp {
                     let mut best = y0 * w + x0;
                     let mut bv = xp[best];
                     for iy in y0..y1 {
-                        for ix in x0..x1 {
-                            let v = xp[iy * w + ix];
-                            if v > bv {
-                                bv = v;
-                                best = iy * w + ix;
-                            }
+                        for (ix, &v) in xp[iy * w + x0..iy * w + x1].iter().enumerate() {
+                            // Selects, not a branch: which input wins is data, and the branch
+                            // missed often enough to cost 2.8 ms of a training step.
+                            let gt = v > bv;
+                            bv = if gt { v } else { bv };
+                            best = if gt { iy * w + x0 + ix } else { best };
                         }
                     }
                     yp[oy * wo + ox] = bv;
