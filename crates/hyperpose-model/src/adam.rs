@@ -85,8 +85,8 @@ pub(crate) struct AdamCoeffs {
 
 impl AdamCoeffs {
     /// One element's update with gradient `g`, each product and sum rounded on its own (Rust
-    /// does not contract them into fused multiply-adds), as the AVX2 kernel of the deferred
-    /// path rounds them too (`ops::skinny`).
+    /// does not contract them into fused multiply-adds), so that the eight-lane build of
+    /// [`AdamCoeffs::update_slice`] gives the same bits.
     #[inline(always)]
     pub(crate) fn update(&self, p: &mut f32, m: &mut f32, v: &mut f32, g: f32) {
         let gi = g * self.gscale;
@@ -262,13 +262,21 @@ impl Adam {
     /// [`Adam::grad_norm`] counting `deferred` too: the gradients that a layer left as
     /// factors instead of in `grads` ([`crate::ops::outer`]), each given with its weight's
     /// [`TensorId`]; their squared norms come from the factors' Gram matrices.
+    ///
+    /// A deferred gradient whose norm passes f32's range counts as ∞ (only past it can an
+    /// element overflow), so that the fault check stops where it would on an overflowed one. An error when a deferred gradient belongs to no parameter, to one
+    /// with a gradient in `grads` too, or to a weight of another shape.
     pub fn grad_norm_with(&self, grads: &GradStore, deferred: &[(TensorId, OuterGrad)]) -> Result<f64> {
+        self.check_deferred(grads, deferred)?;
         let mut total = 0f64;
         for (_, var) in &self.params {
             let g = match grad_of(grads, deferred, var) {
                 Some(Grad::Tensor(g)) => g,
                 Some(Grad::Outer(o)) => {
-                    total += o.squared_norm();
+                    // The Gram sum may round just below 0 where dyᵀx cancels (NaN stays NaN).
+                    let sq = o.squared_norm();
+                    let sq = if sq < 0.0 { 0.0 } else { sq };
+                    total += if sq.sqrt() >= f64::from(f32::MAX) { f64::INFINITY } else { sq };
                     continue;
                 }
                 None => continue,
@@ -306,6 +314,7 @@ impl Adam {
         lr: f64,
         scale: f64,
     ) -> Result<()> {
+        self.check_deferred(grads, deferred)?;
         self.step += 1;
         let t = self.step as i32;
         let bc1 = 1.0 - self.cfg.beta1.powi(t);
@@ -360,6 +369,27 @@ impl Adam {
                     *m = nm.detach();
                     *v = nv.detach();
                 }
+            }
+        }
+        Ok(())
+    }
+
+    /// That every deferred gradient belongs to one of this optimiser's parameters, of its
+    /// shape, and that the parameter has no gradient in `grads` as well.
+    fn check_deferred(&self, grads: &GradStore, deferred: &[(TensorId, OuterGrad)]) -> Result<()> {
+        for (id, o) in deferred {
+            let Some((name, var)) = self.params.iter().find(|(_, v)| v.as_tensor().id() == *id) else {
+                return Err(ModelError::Invalid("a deferred gradient belongs to no parameter of the optimiser".into()));
+            };
+            let (n, f) = o.shape();
+            if var.dims() != [n, f] {
+                return Err(ModelError::Invalid(format!(
+                    "the deferred gradient of `{name}` is [{n}×{f}], the parameter {:?}",
+                    var.dims()
+                )));
+            }
+            if grads.get(var.as_tensor()).is_some() {
+                return Err(ModelError::Invalid(format!("`{name}` has a gradient in the store and a deferred one")));
             }
         }
         Ok(())
@@ -575,11 +605,13 @@ mod tests {
         let vals = |len: usize, seed: f32| (0..len).map(|i| ((i as f32 + seed) * 0.731).sin()).collect::<Vec<f32>>();
         let w0 = vals(n * f, 0.5);
         let make = || Var::from_slice(&w0, (n, f), &Device::Cpu).unwrap();
-        let (va, vb) = (make(), make());
+        let (va, vb, vc) = (make(), make(), make());
         let mut a = Adam::new(vec![("head.w1.weight".into(), va.clone())], AdamConfig::default()).unwrap();
         let mut b = Adam::new(vec![("head.w1.weight".into(), vb.clone())], AdamConfig::default()).unwrap();
-        a.set_lr_scale("head.", 0.5);
-        b.set_lr_scale("head.", 0.5);
+        let mut c = Adam::new(vec![("head.w1.weight".into(), vc.clone())], AdamConfig::default()).unwrap();
+        for o in [&mut a, &mut b, &mut c] {
+            o.set_lr_scale("head.", 0.5);
+        }
         let one = rayon::ThreadPoolBuilder::new().num_threads(1).build().unwrap();
         for t in 0..3u32 {
             let g = OuterGrad::new(vals(nb * f, 7.0 + t as f32), vals(nb * n, 11.0 + t as f32), nb, f, n).unwrap();
@@ -596,11 +628,15 @@ mod tests {
             assert_eq!(one.install(|| a.grad_norm_with(&empty, &deferred).unwrap()).to_bits(), got.to_bits());
             a.step_with(&empty, &deferred, 1e-2, 0.7).unwrap();
             b.step_scaled(&store, 1e-2, 0.7).unwrap();
+            let deferred_c = [(vc.as_tensor().id(), deferred[0].1.clone())];
+            one.install(|| c.step_with(&empty, &deferred_c, 1e-2, 0.7)).unwrap();
             let (pa, pb): (Vec<f32>, Vec<f32>) = (
                 va.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
                 vb.as_tensor().flatten_all().unwrap().to_vec1().unwrap(),
             );
             assert!(pa.iter().zip(&pb).all(|(x, y)| x.to_bits() == y.to_bits()), "step {t}: weights differ");
+            let pc: Vec<f32> = vc.as_tensor().flatten_all().unwrap().to_vec1().unwrap();
+            assert!(pa.iter().zip(&pc).all(|(x, y)| x.to_bits() == y.to_bits()), "step {t}: one thread differs");
         }
         let (sa, sb) = (a.state_tensors().unwrap(), b.state_tensors().unwrap());
         for k in ["m.head.w1.weight", "v.head.w1.weight"] {
@@ -613,5 +649,20 @@ mod tests {
         let bad = [(va.as_tensor().id(), OuterGrad::new(vals(nb * f, 2.0), dy, nb, f, n).unwrap())];
         let empty = (va.as_tensor().detach() * 0.0).unwrap().sum_all().unwrap().backward().unwrap();
         assert!(a.grad_norm_with(&empty, &bad).unwrap().is_nan());
+        // A norm past f32's range is ∞, as the fault check needs.
+        let huge = [(va.as_tensor().id(), OuterGrad::new(vec![1e30; nb * f], vec![1e30; nb * n], nb, f, n).unwrap())];
+        assert_eq!(a.grad_norm_with(&empty, &huge).unwrap(), f64::INFINITY);
+        // A deferred gradient for no parameter, of another shape, or beside a stored one.
+        let g = || OuterGrad::new(vals(nb * f, 3.0), vals(nb * n, 4.0), nb, f, n).unwrap();
+        let stray = Var::from_slice(&w0, (n, f), &Device::Cpu).unwrap();
+        let e = a.step_with(&empty, &[(stray.as_tensor().id(), g())], 1e-2, 1.0).unwrap_err().to_string();
+        assert!(e.contains("no parameter"), "{e}");
+        let wrong = OuterGrad::new(vals(nb * n, 3.0), vals(nb * f, 4.0), nb, n, f).unwrap();
+        let e = a.grad_norm_with(&empty, &[(va.as_tensor().id(), wrong)]).unwrap_err().to_string();
+        assert!(e.contains("[37×101]"), "{e}");
+        let both = va.as_tensor().sqr().unwrap().sum_all().unwrap().backward().unwrap();
+        let e = a.step_with(&both, &[(va.as_tensor().id(), g())], 1e-2, 1.0).unwrap_err().to_string();
+        assert!(e.contains("in the store and a deferred one"), "{e}");
+        assert_eq!(a.step_count(), 3, "a refused step counted");
     }
 }

@@ -437,6 +437,10 @@ impl Trainer {
         if !value.is_finite() {
             return Err(ModelError::Invalid(format!("the loss became {value} at step {iteration}")));
         }
+        // Whatever a failed step left in the slot is not this step's gradient.
+        if let Some((_, slot)) = &self.deferred {
+            slot.take();
+        }
         let grads = profile::time("step.backward", || loss.backward())?;
         let deferred: Vec<_> = self.deferred.iter().filter_map(|(id, slot)| slot.take().map(|g| (*id, g))).collect();
         // One pass over the gradients serves both the fault check and clipping.

@@ -290,7 +290,8 @@ fn deferred_linear_leaves_the_weight_gradient_in_its_slot() {
     use hyperpose_model::ops::mlp::{linear, linear_deferred};
     use hyperpose_model::ops::outer::DeferredGrad;
     let dev = Device::Cpu;
-    for (i, &(b, f, n)) in [(1, 1, 1), (3, 7, 513), (16, 64, 1100)].iter().enumerate() {
+    // (B, F, N): F below, at and off the kernels' 16-column tiles, and an empty batch.
+    for (i, &(b, f, n)) in [(1, 1, 1), (3, 7, 513), (7, 40, 300), (16, 64, 1100), (0, 16, 20)].iter().enumerate() {
         let s = 6000 + 10 * i as u64;
         let t = |v: Vec<f64>, shape: &[usize]| Tensor::from_vec(v, shape, &dev).unwrap().to_dtype(DType::F32).unwrap();
         let x = Var::from_tensor(&t(values(b * f, s, 1.0), &[b, f])).unwrap();
@@ -313,6 +314,20 @@ fn deferred_linear_leaves_the_weight_gradient_in_its_slot() {
         let e = rel_err(&dense, &flat(g.get(w.as_tensor()).unwrap()), 1e-3);
         assert!(e < 1e-6, "B={b} F={f} N={n}: deferred weight gradient error {e:e}");
     }
+    // A second backward pass while the slot is still full fails instead of dropping a gradient.
+    let x = Var::from_tensor(&Tensor::from_vec(values(6, 1, 1.0), (2, 3), &dev).unwrap().to_dtype(DType::F32).unwrap())
+        .unwrap();
+    let w =
+        Var::from_tensor(&Tensor::from_vec(values(12, 2, 1.0), (4, 3), &dev).unwrap().to_dtype(DType::F32).unwrap())
+            .unwrap();
+    let bias = Tensor::zeros(4, DType::F32, &dev).unwrap();
+    let slot = DeferredGrad::new();
+    let pass = || linear_deferred(x.as_tensor(), w.as_tensor(), &bias, &slot).unwrap().sum_all().unwrap().backward();
+    pass().unwrap();
+    let e = pass().unwrap_err().to_string();
+    assert!(e.contains("never taken"), "{e}");
+    assert!(slot.take().is_some());
+    pass().unwrap();
     // f64: nothing deferred.
     let x = Var::from_tensor(&Tensor::from_vec(values(6, 1, 1.0), (2, 3), &dev).unwrap()).unwrap();
     let w = Var::from_tensor(&Tensor::from_vec(values(12, 2, 1.0), (4, 3), &dev).unwrap()).unwrap();

@@ -424,9 +424,10 @@ const LINEAR_ROWS: usize = 512;
 ///
 /// candle's `x.matmul(&w.t())` + broadcast add computes the weight gradient as `[F×N]`, then
 /// transposes it into a strided copy of the 38 MB weight on one thread, and broadcasts the
-/// bias' gradient through a reduction; here the three gradients come out of gemms over
-/// blocks of `N` on rayon threads, in the weight's own layout, and `x` gets none when it is a
-/// constant. The forward runs an AVX2 kernel on f32 where the CPU has one (`ops/skinny.rs`).
+/// bias' gradient through a reduction; here the gradients come out of gemms over blocks of
+/// `N` on rayon threads, in the weight's own layout, and `x` gets none when it is a constant.
+/// On f32, where the CPU has AVX2 and FMA, the forward and `x`'s gradient run AVX2 kernels
+/// instead (`ops/skinny.rs`).
 pub fn linear(x: &Tensor, w: &Tensor, bias: &Tensor) -> CResult<Tensor> {
     linear_op(x, w, bias, None)
 }
@@ -467,7 +468,7 @@ struct LinearOp {
 }
 
 /// Weight rows per call of the AVX2 input-gradient kernel: a 16-column strip of 128 rows
-/// (8 KB) stays in L1 while both groups of eight images read it.
+/// (8 KB) stays in L1 while each group of six images reads it.
 #[cfg(target_arch = "x86_64")]
 const DX_ROWS: usize = 128;
 
@@ -758,7 +759,7 @@ impl CustomOp3 for LinearOp {
             let dy = grad.flatten_all()?.to_vec1::<f32>()?;
             let g = OuterGrad::new(x, dy, self.b, self.f, self.n)
                 .ok_or_else(|| candle_core::Error::Msg("fused linear: gradient factors of the wrong length".into()))?;
-            slot.put(g);
+            slot.put(g)?;
         }
         Ok((dx, dw, Some(db)))
     }

@@ -5,7 +5,7 @@
 //! costs a pass to store, a pass for its norm and a pass for Adam to read, on top of the
 //! product itself (docs/performance.md). [`crate::ops::mlp::linear_deferred`] instead leaves
 //! the factors in a [`DeferredGrad`], and Adam makes each gradient element inside its update
-//! ([`adam_step`]); the norm that clipping and the fault check need follows from the two
+//! (`adam_step`); the norm that clipping and the fault check need follows from the two
 //! factors' Gram matrices, `‖dyᵀx‖² = Σ_bc (x xᵀ)_bc (dy dyᵀ)_bc`.
 //!
 //! ```
@@ -68,7 +68,7 @@ impl OuterGrad {
     }
 
     /// `∂w [n×f]` written out, each element `Σ_b dy[b, j]·x[b, k]` summed over `b` in order,
-    /// one fused multiply-add at a time: the values [`adam_step`] uses.
+    /// one fused multiply-add at a time: the values Adam's update uses.
     pub fn to_dense(&self) -> Vec<f32> {
         let (nb, f, n) = (self.nb, self.f, self.n);
         let mut out = vec![0.0f32; n * f];
@@ -83,6 +83,8 @@ impl OuterGrad {
 
 /// Where a [`crate::ops::mlp::linear_deferred`] layer leaves its weight's gradient during the
 /// backward pass, for the optimiser to take ([`DeferredGrad::take`]). Clones share the slot.
+/// A backward pass that finds the slot still full fails: the last pass's gradient was never
+/// taken, and the weight would silently not train.
 #[derive(Debug, Clone, Default)]
 pub struct DeferredGrad(Arc<Mutex<Option<OuterGrad>>>);
 
@@ -97,8 +99,16 @@ impl DeferredGrad {
         self.0.lock().unwrap_or_else(|e| e.into_inner()).take()
     }
 
-    pub(crate) fn put(&self, g: OuterGrad) {
-        *self.0.lock().unwrap_or_else(|e| e.into_inner()) = Some(g);
+    pub(crate) fn put(&self, g: OuterGrad) -> candle_core::Result<()> {
+        let mut slot = self.0.lock().unwrap_or_else(|e| e.into_inner());
+        if slot.is_some() {
+            candle_core::bail!(
+                "the hyper-layer's deferred weight gradient from an earlier backward pass was never \
+                 taken (take it after each backward pass, Adam::step_with; or apply the layer once per pass)"
+            );
+        }
+        *slot = Some(g);
+        Ok(())
     }
 }
 
@@ -136,7 +146,7 @@ fn outer_rows(g: &OuterGrad, j0: usize, out: &mut [f32], dyt: &mut Vec<f32>) {
     }
 }
 
-/// Whether [`adam_step`] runs its AVX2 kernel here (x86-64 with AVX2 and FMA); elsewhere it
+/// Whether Adam's update of a deferred gradient runs its AVX2 kernel here (x86-64 with AVX2 and FMA); elsewhere it
 /// works too, on a scalar loop slower than writing the gradient out.
 pub fn fused_adam_available() -> bool {
     #[cfg(target_arch = "x86_64")]

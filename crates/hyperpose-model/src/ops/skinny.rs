@@ -1,18 +1,21 @@
-//! An AVX2 kernel for the hyper-layer's forward product `y = x·wᵀ + bias`: 16 images `x`
-//! `[B×F]` against a 39 MB weight `w` `[N×F]` (row-major, N ≈ 38 000 rows).
+//! AVX2 kernels for the hyper-layer's three products: 16 images `x` `[B×F]` against a 38 MB
+//! weight `w` `[N×F]` (row-major, N ≈ 37 000 rows).
 //!
-//! `gemm` packs `w` into its microkernel's layout before multiplying it, and with only 16
-//! output rows the packing costs about as much as the products. This kernel reads `w` where it
-//! lies: a tile of four weight rows by sixteen images keeps its eight accumulators in
-//! registers, the images across the lanes, and sums over `F` in order, one fused multiply-add
-//! at a time, as `gemm`'s microkernel does. On whole 512-row blocks of three images or more
-//! that is `gemm`'s result to the bit (fewer images and short blocks, which `gemm` sums in
-//! other orders, keep `gemm`), so training is byte-identical. On a 2-core AVX2 EPYC the forward
-//! went from 9.1 to 6.4 ms per training step (`hyperpose bench train-step --profile`;
-//! docs/performance.md, "The hyper-layer's forward, and an AVX2 host"). The backward products
-//! stay on `gemm`: hand-written tiles for them were no faster there.
+//! - [`forward`], `y = x·wᵀ + bias`. `gemm` packs `w` into its microkernel's layout before
+//!   multiplying it, and with only 16 output rows the packing costs about as much as the
+//!   products. This kernel reads `w` where it lies: a tile of six weight rows by sixteen
+//!   images keeps its twelve accumulators in registers, the images across the lanes, and sums
+//!   over `F` in order, one fused multiply-add at a time, as `gemm`'s microkernel does. On
+//!   whole 512-row blocks of three images or more that is `gemm`'s result to the bit (fewer
+//!   images and short blocks, which `gemm` sums in other orders, keep `gemm`). On a 2-core
+//!   AVX2 EPYC the forward went from 9.1 to 6.4 ms per training step, and with the prefetch
+//!   of the next tile's rows to 4.9 ms (docs/performance.md).
+//! - [`input_grad`], `dx = dy·w`, six images by sixteen columns, a little faster than `gemm`
+//!   (which again packs `w`).
+//! - [`outer_rows`], rows of the weight gradient `dyᵀ·x`, which Adam makes inside its update
+//!   instead of reading them from memory (`ops::outer`).
 //!
-//! Each sum is taken in that fixed order, so the result does not depend on the thread count.
+//! Each sum is taken in a fixed order, so no result depends on the thread count.
 
 // The tiles index fixed-size register arrays by constant loop counters, which the compiler
 // unrolls; iterators over them would hide that.
@@ -149,9 +152,9 @@ unsafe fn outer_tile<const R: usize, const C: usize>(
 const OUTER_R: usize = 6;
 
 /// Rows of the weight gradient `dyᵀ·x` (`x [nb×f]`) into `g` (`rows·f` values), from
-/// those rows' `dy` given transposed (`dyt [rows×nbp]`, as [`transpose_padded`] makes it,
-/// so that a tile's sixteen images are one cache line: `dy`'s own rows, 147 KB apart, all fell
-/// in one L1 set), each element `Σ_b dy[b, j]·x[b, k]` summed over `b` in order, one fused
+/// those rows' `dy` given transposed (`dyt [rows×nbp]`, row `r` holding `dy[·, j0 + r]`, so
+/// that a tile reads its images from one or two cache lines: `dy`'s own rows, 147 KB apart,
+/// all fell in one L1 set), each element `Σ_b dy[b, j]·x[b, k]` summed over `b` in order, one fused
 /// multiply-add at a time (`tests::outer_rows_sum_in_order_with_fused_multiply_adds`).
 ///
 /// # Safety
@@ -375,9 +378,11 @@ mod tests {
                     for r in 0..rows {
                         dyt[r * nbp..r * nbp + nb].copy_from_slice(&dy[r * nb..(r + 1) * nb]);
                     }
-                    let mut g = vec![f32::NAN; rows * f];
+                    // Three guard values past the rows, which the kernel must leave alone.
+                    let mut g = vec![f32::NAN; rows * f + 3];
                     // SAFETY: AVX2/FMA checked above; the buffers have the documented sizes.
-                    unsafe { outer_rows(&dyt, nbp, &x, nb, f, &mut g) };
+                    unsafe { outer_rows(&dyt, nbp, &x, nb, f, &mut g[..rows * f]) };
+                    assert!(g[rows * f..].iter().all(|v| v.is_nan()), "wrote past the rows");
                     for r in 0..rows {
                         for k in 0..f {
                             let want = (0..nb).fold(0.0f32, |acc, b| dy[r * nb + b].mul_add(x[b * f + k], acc));
