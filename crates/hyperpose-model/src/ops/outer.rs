@@ -232,12 +232,14 @@ mod tests {
         assert!(OuterGrad::new(vec![0.0; 3], vec![0.0; 4], 1, 3, 5).is_none(), "wrong dy length accepted");
     }
 
-    /// The slot hands its gradient over once.
+    /// The slot hands its gradient over once, and refuses a second before it is taken.
     #[test]
     fn slot_is_emptied_by_take() {
         let slot = DeferredGrad::new();
         assert!(slot.take().is_none());
-        slot.clone().put(OuterGrad::new(vec![1.0], vec![2.0], 1, 1, 1).unwrap());
+        let g = OuterGrad::new(vec![1.0], vec![2.0], 1, 1, 1).unwrap();
+        slot.clone().put(g.clone()).unwrap();
+        assert!(slot.put(g).unwrap_err().to_string().contains("never taken"), "a full slot was overwritten");
         assert_eq!(slot.take().map(|g| g.to_dense()), Some(vec![2.0]));
         assert!(slot.take().is_none());
     }
