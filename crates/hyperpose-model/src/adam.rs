@@ -129,6 +129,17 @@ impl AdamCoeffs {
 
 const CHUNK: usize = 1 << 14;
 
+/// The parameter's values, which the fused updates write in place: contiguous f32 only.
+fn param_slice<'s>(storage: &'s mut CpuStorage, layout: &Layout) -> CResult<&'s mut [f32]> {
+    let (start, end) = layout
+        .contiguous_offsets()
+        .ok_or_else(|| candle_core::Error::Msg("fused adam: parameter is not contiguous".into()))?;
+    match storage {
+        CpuStorage::F32(v) => Ok(&mut v[start..end]),
+        _ => candle_core::bail!("fused adam: parameters must be f32"),
+    }
+}
+
 /// One chunk of (parameter, gradient, first moment, second moment), as rayon's zips nest them.
 type AdamChunk<'a> = (((&'a mut [f32], &'a [f32]), &'a mut [f32]), &'a mut [f32]);
 
@@ -138,13 +149,7 @@ impl InplaceOp1 for FusedStep<'_> {
     }
 
     fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> CResult<()> {
-        let (start, end) = layout
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("fused adam: parameter is not contiguous".into()))?;
-        let p = match storage {
-            CpuStorage::F32(v) => &mut v[start..end],
-            _ => candle_core::bail!("fused adam: parameters must be f32"),
-        };
+        let p = param_slice(storage, layout)?;
         let mut m = self.m.borrow_mut();
         let mut v = self.v.borrow_mut();
         if p.len() != self.grad.len() || p.len() != m.len() {
@@ -194,13 +199,7 @@ impl InplaceOp1 for OuterStep<'_> {
     }
 
     fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> CResult<()> {
-        let (start, end) = layout
-            .contiguous_offsets()
-            .ok_or_else(|| candle_core::Error::Msg("fused adam: parameter is not contiguous".into()))?;
-        let p = match storage {
-            CpuStorage::F32(v) => &mut v[start..end],
-            _ => candle_core::bail!("fused adam: parameters must be f32"),
-        };
+        let p = param_slice(storage, layout)?;
         let (mut m, mut v) = (self.m.borrow_mut(), self.v.borrow_mut());
         crate::ops::outer::adam_step(self.grad, p, &mut m, &mut v, &self.c)
     }
