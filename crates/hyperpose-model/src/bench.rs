@@ -134,11 +134,9 @@ pub fn train_step_profile(b: &TrainStepBench, kernels: Kernels) -> Result<(Vec<f
         let images = model.images_tensor(&batch.images, batch.batch_size, batch.height, batch.width)?;
         let loss = model.loss_klein(&images, &queries, groups, 1.0)?;
         std::hint::black_box(loss.to_scalar::<f32>()?);
-        if let Some((_, slot)) = &deferred {
-            slot.take();
-        }
+        drop(crate::ops::outer::take_deferred(&deferred));
         let grads = profile::time("phase.backward", || loss.backward())?;
-        let deferred: Vec<_> = deferred.iter().filter_map(|(id, slot)| slot.take().map(|g| (*id, g))).collect();
+        let deferred = crate::ops::outer::take_deferred(&deferred);
         let norm = profile::time("phase.grad_norm", || adam.grad_norm_with(&grads, &deferred))?;
         std::hint::black_box(norm);
         profile::time("phase.adam", || adam.step_with(&grads, &deferred, cfg.lr_at(i), 1.0))?;

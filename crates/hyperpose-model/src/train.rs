@@ -52,6 +52,7 @@ use crate::config::{DataFormat, QueryMode, TrainConfig};
 use crate::error::{ModelError, Result};
 use crate::model::Model;
 use crate::ops::klein::{klein_turn, GROUP, KLEIN};
+use crate::ops::outer::take_deferred;
 use crate::ops::profile;
 use crate::params::read_safetensors;
 
@@ -438,11 +439,9 @@ impl Trainer {
             return Err(ModelError::Invalid(format!("the loss became {value} at step {iteration}")));
         }
         // Whatever a failed step left in the slot is not this step's gradient.
-        if let Some((_, slot)) = &self.deferred {
-            slot.take();
-        }
+        drop(take_deferred(&self.deferred));
         let grads = profile::time("step.backward", || loss.backward())?;
-        let deferred: Vec<_> = self.deferred.iter().filter_map(|(id, slot)| slot.take().map(|g| (*id, g))).collect();
+        let deferred = take_deferred(&self.deferred);
         // One pass over the gradients serves both the fault check and clipping.
         let norm = profile::time("step.grad_norm", || self.adam.grad_norm_with(&grads, &deferred))?;
         if !norm.is_finite() {

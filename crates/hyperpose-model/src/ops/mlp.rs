@@ -635,11 +635,7 @@ impl LinearOp {
                     let mut dyt = vec![0.0f32; DX_ROWS * nbp];
                     for s0 in (0..len).step_by(DX_ROWS) {
                         let sl = DX_ROWS.min(len - s0);
-                        for jj in 0..sl {
-                            for b in 0..nb {
-                                dyt[jj * nbp + b] = dy[b * n + n0 + s0 + jj];
-                            }
-                        }
+                        super::skinny::columns_as_rows(dy, nb, n, n0 + s0, sl, nbp, &mut dyt);
                         let wb = &w[(n0 + s0) * f..(n0 + s0 + sl) * f];
                         // SAFETY: AVX2/FMA checked; dyt holds sl×nbp values, wb sl×f, dx nb×f.
                         unsafe { super::skinny::input_grad(&dyt, nb, nbp, wb, sl, f, dxf, s0 > 0) };

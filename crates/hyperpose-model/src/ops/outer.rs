@@ -18,6 +18,7 @@
 
 use std::sync::{Arc, Mutex};
 
+use candle_core::TensorId;
 use rayon::prelude::*;
 
 use crate::adam::AdamCoeffs;
@@ -70,13 +71,12 @@ impl OuterGrad {
     /// `∂w [n×f]` written out, each element `Σ_b dy[b, j]·x[b, k]` summed over `b` in order,
     /// one fused multiply-add at a time: the values Adam's update uses.
     pub fn to_dense(&self) -> Vec<f32> {
-        let (nb, f, n) = (self.nb, self.f, self.n);
-        let mut out = vec![0.0f32; n * f];
-        out.par_chunks_mut(f.max(1)).enumerate().for_each(|(j, row)| {
-            for (k, o) in row.iter_mut().enumerate() {
-                *o = (0..nb).fold(0.0f32, |acc, b| self.dy[b * n + j].mul_add(self.x[b * f + k], acc));
-            }
-        });
+        let mut out = vec![0.0f32; self.n * self.f];
+        if self.f > 0 {
+            out.par_chunks_mut(SUB_ROWS * self.f)
+                .enumerate()
+                .for_each_init(Vec::new, |dyt, (i, rows)| outer_rows(self, i * SUB_ROWS, rows, dyt));
+        }
         out
     }
 }
@@ -126,14 +126,10 @@ fn outer_rows(g: &OuterGrad, j0: usize, out: &mut [f32], dyt: &mut Vec<f32>) {
     let rows = out.len() / f;
     #[cfg(target_arch = "x86_64")]
     if super::skinny::available() {
+        // The kernel reads lanes 0..nb only, so the padding may hold anything.
         let nbp = nb.div_ceil(8) * 8;
-        dyt.clear();
         dyt.resize(rows * nbp, 0.0);
-        for r in 0..rows {
-            for b in 0..nb {
-                dyt[r * nbp + b] = g.dy[b * n + j0 + r];
-            }
-        }
+        super::skinny::columns_as_rows(&g.dy, nb, n, j0, rows, nbp, dyt);
         // SAFETY: AVX2/FMA checked; dyt is rows×nbp, x nb×f (OuterGrad::new), out rows×f.
         unsafe { super::skinny::outer_rows(dyt, nbp, &g.x, nb, f, out) };
         return;
@@ -144,6 +140,12 @@ fn outer_rows(g: &OuterGrad, j0: usize, out: &mut [f32], dyt: &mut Vec<f32>) {
             *o = (0..nb).fold(0.0f32, |acc, b| g.dy[b * n + j0 + r].mul_add(g.x[b * f + k], acc));
         }
     }
+}
+
+/// The gradients that deferring layers left in `slots` (with their weights' ids, as
+/// [`crate::Adam::step_with`] takes them), leaving the slots empty.
+pub fn take_deferred<'a>(slots: impl IntoIterator<Item = &'a (TensorId, DeferredGrad)>) -> Vec<(TensorId, OuterGrad)> {
+    slots.into_iter().filter_map(|(id, slot)| slot.take().map(|g| (*id, g))).collect()
 }
 
 /// Whether Adam's update of a deferred gradient runs its AVX2 kernel here (x86-64 with AVX2 and FMA); elsewhere it

@@ -291,6 +291,18 @@ pub(crate) unsafe fn input_grad(
     }
 }
 
+/// Columns `j0..j0 + rows` of `src` (`[nb×n]`) as the rows of `dst` (`[rows×nbp]`, row `r`
+/// holding `src[·, j0 + r]`), the layout [`outer_rows`] and [`input_grad`] read `dy` in;
+/// lanes `nb..nbp` are not written (zero in a zeroed buffer).
+#[allow(clippy::too_many_arguments)]
+pub(crate) fn columns_as_rows(src: &[f32], nb: usize, n: usize, j0: usize, rows: usize, nbp: usize, dst: &mut [f32]) {
+    for r in 0..rows {
+        for b in 0..nb {
+            dst[r * nbp + b] = src[b * n + j0 + r];
+        }
+    }
+}
+
 /// `x` (`[nb×f]`) transposed into `[f×nbp]` with `nbp` = `nb` rounded up to 8, the padding 0.
 pub(crate) fn transpose_padded(x: &[f32], nb: usize, f: usize) -> (Vec<f32>, usize) {
     let nbp = nb.div_ceil(8) * 8;
