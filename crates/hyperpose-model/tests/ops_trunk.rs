@@ -49,9 +49,15 @@ const CONV_CASES: &[ConvCase] = &[
     (1, 3, 6, 6, 2, 1, 1, 0),
     (2, 8, 2, 2, 16, 3, 1, 1),
     (1, 2, 4, 5, 3, 3, 1, 0),
+    // The direct kernels' shapes (f32, 3×3 at stride 1 and padding 1, rows of 8 pixels or
+    // more, channels in fours and eights), with a pixel vector and 8 channels left over from
+    // the tiles, and a stage-1-like plane; `direct_conv_*` below checks that they ran.
+    (3, 4, 3, 8, 24, 3, 1, 1),
+    (2, 8, 16, 16, 16, 3, 1, 1),
 ];
 
-const LAYOUTS: [conv::ConvLayout; 3] = [conv::ConvLayout::Auto, conv::ConvLayout::Batched, conv::ConvLayout::PerImage];
+const LAYOUTS: [conv::ConvLayout; 4] =
+    [conv::ConvLayout::Auto, conv::ConvLayout::Batched, conv::ConvLayout::PerImage, conv::ConvLayout::Direct];
 
 /// The fused convolution in `layout` against candle's, in value and in both gradients.
 fn check_conv_against_candle(case: ConvCase, seed: u64, layout: conv::ConvLayout) {
@@ -99,14 +105,21 @@ fn conv_goes_image_by_image_from_64_output_pixels_and_agrees_with_the_batched_ge
 
 #[test]
 fn per_image_conv_gradients_do_not_depend_on_the_thread_count() {
-    // 20 images: 10 groups of 2, each summing its weight gradient in order.
-    let x = Var::from_tensor(&rand_t(&[20, 3, 9, 9], 61, DType::F32)).unwrap();
-    let wt = Var::from_tensor(&rand_t(&[5, 3, 3, 3], 62, DType::F32)).unwrap();
-    let r = rand_t(&[20, 5, 9, 9], 63, DType::F32);
+    // 20 images: 10 groups of 2, each summing its weight gradient in order; per image by gemm
+    // and on the direct kernels.
+    for (cin, w, cout, layout) in [(3, 9, 5, conv::ConvLayout::PerImage), (4, 8, 8, conv::ConvLayout::Direct)] {
+        conv_gradients_do_not_depend_on_the_thread_count(cin, w, cout, layout);
+    }
+}
+
+fn conv_gradients_do_not_depend_on_the_thread_count(cin: usize, w: usize, cout: usize, layout: conv::ConvLayout) {
+    let x = Var::from_tensor(&rand_t(&[20, cin, 9, w], 61, DType::F32)).unwrap();
+    let wt = Var::from_tensor(&rand_t(&[cout, cin, 3, 3], 62, DType::F32)).unwrap();
+    let r = rand_t(&[20, cout, 9, w], 63, DType::F32);
     let grads = |threads: usize| {
         let pool = rayon::ThreadPoolBuilder::new().num_threads(threads).build().unwrap();
         pool.install(|| {
-            let y = conv::conv2d_with(x.as_tensor(), wt.as_tensor(), 1, 1, conv::ConvLayout::PerImage).unwrap();
+            let y = conv::conv2d_with(x.as_tensor(), wt.as_tensor(), 1, 1, layout).unwrap();
             let g = y.mul(&r).unwrap().sum_all().unwrap().backward().unwrap();
             let bits = |t: &Tensor| {
                 t.flatten_all().unwrap().to_vec1::<f32>().unwrap().iter().map(|v| v.to_bits()).collect::<Vec<_>>()
@@ -117,6 +130,23 @@ fn per_image_conv_gradients_do_not_depend_on_the_thread_count() {
     let one = grads(1);
     assert!(one.1.iter().any(|&b| b != 0), "the weight gradient is zero");
     assert_eq!(one, grads(3));
+}
+
+#[test]
+fn direct_conv_runs_where_the_cpu_has_avx2() {
+    // The profile's region names say which kernel ran (no other test here records one).
+    let x = Var::from_tensor(&rand_t(&[2, 8, 16, 16], 71, DType::F32)).unwrap();
+    let wt = Var::from_tensor(&rand_t(&[16, 8, 3, 3], 72, DType::F32)).unwrap();
+    hyperpose_model::ops::profile::enable(true);
+    conv::conv2d(x.as_tensor(), wt.as_tensor(), 1, 1).unwrap().sum_all().unwrap().backward().unwrap();
+    hyperpose_model::ops::profile::enable(false);
+    let ran: Vec<_> = hyperpose_model::ops::profile::take().iter().map(|e| e.name).collect();
+    #[cfg(target_arch = "x86_64")]
+    if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        assert!(ran.contains(&"conv.bwd_direct"), "the direct kernels did not run: {ran:?}");
+        return;
+    }
+    assert!(ran.contains(&"conv.bwd_per_image"), "{ran:?}");
 }
 
 #[test]

@@ -1,6 +1,6 @@
 //! 2-D convolution (NCHW input, OIHW weight, square kernel, no bias, no dilation or groups)
-//! by im2col + `gemm`, with a hand-written backward pass, in one of two layouts
-//! ([`ConvLayout`]).
+//! by im2col + `gemm` or by direct kernels, with a hand-written backward pass, in one of
+//! three layouts ([`ConvLayout`]).
 //!
 //! **Per image**, for layers with many output pixels per image (the stem and the first two
 //! stages of a ResNet at 64² input): each image's column matrix `[Cin·K·K, Ho·Wo]` is built
@@ -18,7 +18,13 @@
 //! (backward) between `[B, Cout, P]` and `[Cout, B·P]`. The gemms run on rayon's threads;
 //! im2col and col2im are parallel over rows and image planes.
 //!
-//! Both keep the forward pass's column matrices for the backward pass when they are small
+//! **Direct**, for the 3×3 stride-1 convolutions of the first two stages in f32 on an AVX2
+//! CPU: `ops::direct`'s kernels read the zero-padded image in place, with no column matrix,
+//! images in parallel as per image. On the 2-core AVX2 EPYC they run at 70–77 GFLOP/s on one
+//! core where `gemm` ran these shapes at 53–62 with its columns already in cache
+//! (docs/performance.md).
+//!
+//! The gemm layouts keep the forward pass's column matrices for the backward pass when they are small
 //! (16 MB in f32) and otherwise recompute them, and compute only the gradients whose
 //! argument is tracked ([`Tensor::track_op`]): the stem's image input gets none.
 
@@ -29,6 +35,8 @@ use std::sync::Mutex;
 use candle_core::backend::BackendStorage;
 use rayon::prelude::*;
 
+#[cfg(target_arch = "x86_64")]
+use crate::ops::direct;
 use crate::ops::gemm;
 use crate::ops::profile;
 use crate::ops::storage::{build_par, build_with, cpu_slice, from_vec, with_slice, zero};
@@ -251,16 +259,21 @@ fn forward<T: WithDType>(x: &[T], w: &[T], g: &Geom) -> (Vec<T>, Option<Vec<T>>)
 /// How [`conv2d_with`] arranges a convolution's gemms.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum ConvLayout {
-    /// [`ConvLayout::PerImage`] where an image has at least [`PER_IMAGE_MIN_PIXELS`] output
-    /// pixels and the batch holds two images or more, [`ConvLayout::Batched`] otherwise. The
-    /// choice depends on the shapes alone, never on the thread count, so that a run gives the
-    /// same numbers on any machine.
+    /// [`ConvLayout::Direct`] where it applies, else [`ConvLayout::PerImage`] where an image
+    /// has at least [`PER_IMAGE_MIN_PIXELS`] output pixels and the batch holds two images or
+    /// more, [`ConvLayout::Batched`] otherwise. The choice depends on the shapes and the CPU's
+    /// instruction set alone, never on the thread count, so that a run gives the same numbers
+    /// on any machine of one kind.
     #[default]
     Auto,
     /// One gemm per pass over the whole batch's column matrix, threaded inside the gemm.
     Batched,
     /// One single-threaded gemm per image, images in parallel.
     PerImage,
+    /// The direct kernels (`ops::direct`) where they apply: f32 on a CPU with AVX2 and FMA,
+    /// a 3×3 kernel at stride 1 and padding 1, rows a multiple of 8 pixels wide and channel
+    /// counts multiples of 4. [`ConvLayout::PerImage`] elsewhere.
+    Direct,
 }
 
 /// Output pixels per image from which [`ConvLayout::Auto`] goes image by image: at 64² input
@@ -277,9 +290,26 @@ impl ConvLayout {
         match self {
             ConvLayout::Auto => g.b >= 2 && g.pix() >= PER_IMAGE_MIN_PIXELS,
             ConvLayout::Batched => false,
-            ConvLayout::PerImage => true,
+            ConvLayout::PerImage | ConvLayout::Direct => true,
         }
     }
+
+    /// Whether an f32 convolution of `g` runs on the direct kernels.
+    fn direct(self, g: &Geom) -> bool {
+        matches!(self, ConvLayout::Auto | ConvLayout::Direct) && direct_fits(g)
+    }
+}
+
+/// Whether the direct kernels take `g` on this CPU.
+#[cfg(target_arch = "x86_64")]
+fn direct_fits(g: &Geom) -> bool {
+    g.k == 3 && g.s == 1 && g.p == 1 && direct::fits(g.cin, g.cout, g.h, g.w) && super::skinny::available()
+}
+
+/// The direct kernels are written for x86-64.
+#[cfg(not(target_arch = "x86_64"))]
+fn direct_fits(_: &Geom) -> bool {
+    false
 }
 
 /// A scratch buffer for one image's column matrix.
@@ -349,10 +379,49 @@ fn forward_per_image<T: WithDType>(x: &[T], w: &[T], g: &Geom) -> (Vec<T>, Optio
     (y, kept)
 }
 
-/// (∂w, ∂x) image by image, each as asked for, reading the column matrices `kept` by the
-/// forward pass or else recomputing each image's. Images go in fixed groups; each group sums
-/// its images' weight gradients in order and the groups' sums are added in order, so the
+/// (∂w, ∂x) image by image, each as asked for, in fixed groups of images: `image(state, b,
+/// dw, dx)` writes image `b`'s weight gradient into `dw` (`Some((dw, accumulate))`: added to
+/// it after the group's first image) and its input gradient into `dx` (zeroed). Each group
+/// sums its images' weight gradients in order and the groups' sums are added in order, so the
 /// result does not depend on the thread count.
+fn grouped_backward<T: WithDType, S>(
+    g: &Geom,
+    want_dw: bool,
+    want_dx: bool,
+    init: impl Fn() -> S + Sync + Send,
+    image: impl Fn(&mut S, usize, Option<(&mut [T], bool)>, Option<&mut [T]>) + Sync + Send,
+) -> (Option<Vec<T>>, Option<Vec<T>>) {
+    let (rows, img_in) = (g.rows(), g.cin * g.h * g.w);
+    let per = g.b.div_ceil(MAX_PARTIALS);
+    let groups = g.b.div_ceil(per);
+    let mut dx = if want_dx { vec![zero::<T>(); g.b * img_in] } else { Vec::new() };
+    let slots: Vec<Option<&mut [T]>> =
+        if want_dx { dx.chunks_mut(per * img_in).map(Some).collect() } else { (0..groups).map(|_| None).collect() };
+    let partials: Vec<Vec<T>> = slots
+        .into_par_iter()
+        .enumerate()
+        .map_init(&init, |state, (grp, mut dxg)| {
+            let mut dw = vec![zero::<T>(); if want_dw { g.cout * rows } else { 0 }];
+            for (i, b) in (grp * per..((grp + 1) * per).min(g.b)).enumerate() {
+                let dxb = dxg.as_deref_mut().map(|d| &mut d[i * img_in..][..img_in]);
+                image(state, b, want_dw.then_some((&mut dw[..], i > 0)), dxb);
+            }
+            dw
+        })
+        .collect();
+    let dw = want_dw.then(|| {
+        let mut it = partials.into_iter();
+        let mut dw = it.next().unwrap_or_default();
+        for p in it {
+            dw.iter_mut().zip(&p).for_each(|(a, &v)| *a += v);
+        }
+        dw
+    });
+    (dw, want_dx.then_some(dx))
+}
+
+/// (∂w, ∂x) image by image ([`grouped_backward`]), reading the column matrices `kept` by the
+/// forward pass or else recomputing each image's.
 fn backward_per_image<T: WithDType>(
     x: &[T],
     kept: Option<&[T]>,
@@ -365,95 +434,136 @@ fn backward_per_image<T: WithDType>(
     let _p = profile::scope("conv.bwd_per_image");
     let (rows, pix, img_in, img_out) = (g.rows(), g.pix(), g.cin * g.h * g.w, g.cout * g.pix());
     let one = T::from_f64(1.0);
-    let per = g.b.div_ceil(MAX_PARTIALS);
-    let groups = g.b.div_ceil(per);
-    let mut dx = if want_dx { vec![zero::<T>(); g.b * img_in] } else { Vec::new() };
-    let slots: Vec<Option<&mut [T]>> =
-        if want_dx { dx.chunks_mut(per * img_in).map(Some).collect() } else { (0..groups).map(|_| None).collect() };
-    let partials: Vec<Vec<T>> = slots
-        .into_par_iter()
-        .enumerate()
-        .map_init(
-            // Only what is used: no column buffer where the forward's columns were kept, no
-            // column-gradient buffer where the gemm writes the input gradient itself.
-            || {
-                let col = if kept.is_none() { col_buffer::<T>(g) } else { Vec::new() };
-                (col, vec![zero::<T>(); if want_dx && !g.is_pointwise() { rows * pix } else { 0 }])
-            },
-            |(col, dcol), (grp, mut dxg)| {
-                let mut dw = vec![zero::<T>(); if want_dw { g.cout * rows } else { 0 }];
-                for (i, b) in (grp * per..((grp + 1) * per).min(g.b)).enumerate() {
-                    let gb = &grad[b * img_out..][..img_out];
-                    if want_dw {
-                        let colp = match kept {
-                            Some(k) => k[b * rows * pix..].as_ptr(),
-                            None => image_columns(&x[b * img_in..][..img_in], g, col),
-                        };
-                        // ∂w [cout × rows] (+)= grad_b [cout × pix] · colᵀ [pix × rows].
-                        // SAFETY: the columns are [rows × pix] row-major, read transposed.
-                        unsafe {
-                            gemm::single(
-                                g.cout,
-                                rows,
-                                pix,
-                                dw.as_mut_ptr(),
-                                rows as isize,
-                                gb.as_ptr(),
-                                pix as isize,
-                                1,
-                                colp,
-                                1,
-                                pix as isize,
-                                i > 0,
-                                one,
-                            )
-                        };
-                    }
-                    if let Some(dxg) = dxg.as_deref_mut() {
-                        let dxb = &mut dxg[i * img_in..][..img_in];
-                        // ∂col [rows × pix] = wᵀ [rows × cout] · grad_b [cout × pix].
-                        // SAFETY: w is [cout × rows] read transposed; dst holds rows × pix.
-                        let dcol_into = |dst: &mut [T]| unsafe {
-                            gemm::single(
-                                rows,
-                                pix,
-                                g.cout,
-                                dst.as_mut_ptr(),
-                                pix as isize,
-                                w.as_ptr(),
-                                1,
-                                rows as isize,
-                                gb.as_ptr(),
-                                pix as isize,
-                                1,
-                                false,
-                                one,
-                            )
-                        };
-                        if g.is_pointwise() {
-                            // The pointwise column gradient is the input gradient itself.
-                            dcol_into(dxb);
-                        } else {
-                            dcol_into(dcol);
-                            for (ci, plane) in dxb.chunks_exact_mut(g.h * g.w).enumerate() {
-                                col2im_plane(plane, g, ci, |r| &dcol[r * pix..][..pix]);
-                            }
-                        }
+    grouped_backward(
+        g,
+        want_dw,
+        want_dx,
+        // Only what is used: no column buffer where the forward's columns were kept, no
+        // column-gradient buffer where the gemm writes the input gradient itself.
+        || {
+            let col = if kept.is_none() { col_buffer::<T>(g) } else { Vec::new() };
+            (col, vec![zero::<T>(); if want_dx && !g.is_pointwise() { rows * pix } else { 0 }])
+        },
+        |(col, dcol), b, dw, dxb| {
+            let gb = &grad[b * img_out..][..img_out];
+            if let Some((dw, accumulate)) = dw {
+                let colp = match kept {
+                    Some(k) => k[b * rows * pix..].as_ptr(),
+                    None => image_columns(&x[b * img_in..][..img_in], g, col),
+                };
+                // ∂w [cout × rows] (+)= grad_b [cout × pix] · colᵀ [pix × rows].
+                // SAFETY: the columns are [rows × pix] row-major, read transposed.
+                unsafe {
+                    gemm::single(
+                        g.cout,
+                        rows,
+                        pix,
+                        dw.as_mut_ptr(),
+                        rows as isize,
+                        gb.as_ptr(),
+                        pix as isize,
+                        1,
+                        colp,
+                        1,
+                        pix as isize,
+                        accumulate,
+                        one,
+                    )
+                };
+            }
+            if let Some(dxb) = dxb {
+                // ∂col [rows × pix] = wᵀ [rows × cout] · grad_b [cout × pix].
+                // SAFETY: w is [cout × rows] read transposed; dst holds rows × pix.
+                let dcol_into = |dst: &mut [T]| unsafe {
+                    gemm::single(
+                        rows,
+                        pix,
+                        g.cout,
+                        dst.as_mut_ptr(),
+                        pix as isize,
+                        w.as_ptr(),
+                        1,
+                        rows as isize,
+                        gb.as_ptr(),
+                        pix as isize,
+                        1,
+                        false,
+                        one,
+                    )
+                };
+                if g.is_pointwise() {
+                    // The pointwise column gradient is the input gradient itself.
+                    dcol_into(dxb);
+                } else {
+                    dcol_into(dcol);
+                    for (ci, plane) in dxb.chunks_exact_mut(g.h * g.w).enumerate() {
+                        col2im_plane(plane, g, ci, |r| &dcol[r * pix..][..pix]);
                     }
                 }
-                dw
-            },
-        )
-        .collect();
-    let dw = want_dw.then(|| {
-        let mut it = partials.into_iter();
-        let mut dw = it.next().unwrap_or_default();
-        for p in it {
-            dw.iter_mut().zip(&p).for_each(|(a, &v)| *a += v);
-        }
+            }
+        },
+    )
+}
+
+/// The output `[B, Cout, H, W]` on the direct kernels, image by image; nothing is kept.
+#[cfg(target_arch = "x86_64")]
+fn forward_direct(x: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
+    let _p = profile::scope("conv.fwd");
+    let (out, img) = (g.cout * g.pix(), g.cin * g.h * g.w);
+    let wpk = direct::pack(w, g.cout, g.cin, false);
+    let n = g.b * out;
+    let mut y = Vec::with_capacity(n);
+    y.spare_capacity_mut()[..n].par_chunks_mut(out).enumerate().for_each_init(Vec::new, |xp, (b, yb)| {
+        direct::pad(&x[b * img..][..img], g.cin, g.h, g.w, xp);
+        // SAFETY: `direct_fits` checked AVX2, FMA and the sizes; yb holds the image's
+        // cout·pix outputs, all of which the kernel writes.
+        unsafe { direct::forward(xp, &wpk, g.cin, g.cout, g.h, g.w, yb.as_mut_ptr() as *mut f32) };
+    });
+    // SAFETY: every image's block was written, and the blocks cover 0..n.
+    unsafe { y.set_len(n) };
+    y
+}
+
+/// (∂w, ∂x) on the direct kernels ([`grouped_backward`]): the image padded again and the
+/// output gradient transposed for the weight gradient (which comes out transposed, `[Cin·9,
+/// Cout]`, and is turned once at the end), the output gradient padded for the input gradient.
+#[cfg(target_arch = "x86_64")]
+fn backward_direct(
+    x: &[f32],
+    w: &[f32],
+    grad: &[f32],
+    g: &Geom,
+    want_dw: bool,
+    want_dx: bool,
+) -> (Option<Vec<f32>>, Option<Vec<f32>>) {
+    let _p = profile::scope("conv.bwd_direct");
+    let (img_in, img_out) = (g.cin * g.h * g.w, g.cout * g.pix());
+    let adjoint = if want_dx { direct::pack(w, g.cout, g.cin, true) } else { Vec::new() };
+    let (dwt, dx) = grouped_backward(
+        g,
+        want_dw,
+        want_dx,
+        || (Vec::new(), Vec::new()),
+        |(pad, dyt): &mut (Vec<f32>, Vec<f32>), b, dwt, dxb| {
+            let gb = &grad[b * img_out..][..img_out];
+            // SAFETY (both kernels): `direct_fits` checked AVX2, FMA and the sizes.
+            if let Some((dwt, accumulate)) = dwt {
+                direct::pad(&x[b * img_in..][..img_in], g.cin, g.h, g.w, pad);
+                direct::transpose(gb, g.cout, g.pix(), dyt);
+                unsafe { direct::weight_grad(pad, dyt, g.cin, g.cout, g.h, g.w, dwt, accumulate) };
+            }
+            if let Some(dxb) = dxb {
+                direct::pad(gb, g.cout, g.h, g.w, pad);
+                unsafe { direct::forward(pad, &adjoint, g.cout, g.cin, g.h, g.w, dxb.as_mut_ptr()) };
+            }
+        },
+    );
+    let dw = dwt.map(|t| {
+        let mut dw = Vec::new();
+        direct::transpose(&t, g.rows(), g.cout, &mut dw);
         dw
     });
-    (dw, want_dx.then_some(dx))
+    (dw, dx)
 }
 
 /// The convolution as a candle op: `x [B, Cin, H, W]` ⊛ `w [Cout, Cin, K, K]`.
@@ -474,6 +584,23 @@ impl Conv2dOp {
     fn take_kept<T: WithDType>(&self) -> Result<Option<Vec<T>>> {
         let kept = self.col.lock().unwrap_or_else(|e| e.into_inner()).take();
         kept.map(T::cpu_storage_data).transpose()
+    }
+
+    /// The backward pass on the direct kernels.
+    #[cfg(target_arch = "x86_64")]
+    fn bwd_direct(&self, x: &Tensor, w: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+        let g = self.geom(x, w)?;
+        let (want_dw, want_dx) = (w.track_op(), x.track_op());
+        let (dw, dx) = with_slice::<f32, _>(x, "conv2d backward", |xs| {
+            with_slice::<f32, _>(w, "conv2d backward", |ws| {
+                with_slice::<f32, _>(grad, "conv2d backward", |gr| {
+                    Ok(backward_direct(xs, ws, gr, &g, want_dw, want_dx))
+                })
+            })
+        })?;
+        let dx = dx.map(|v| from_vec(v, x.dims())).transpose()?;
+        let dw = dw.map(|v| from_vec(v, w.dims())).transpose()?;
+        Ok((dx, dw))
     }
 
     fn bwd_t<T: WithDType>(&self, x: &Tensor, w: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
@@ -577,6 +704,10 @@ impl CustomOp2 for Conv2dOp {
         match (s1, s2) {
             (CpuStorage::F32(_), CpuStorage::F32(_)) => {
                 let (x, w) = (cpu_slice::<f32>(s1, l1, "conv2d")?, cpu_slice::<f32>(s2, l2, "conv2d")?);
+                #[cfg(target_arch = "x86_64")]
+                if self.layout.direct(&g) {
+                    return Ok((CpuStorage::F32(forward_direct(x, w, &g)), shape));
+                }
                 let (y, col) = if self.layout.per_image(&g) { forward_per_image(x, w, &g) } else { forward(x, w, &g) };
                 *self.col.lock().unwrap_or_else(|e| e.into_inner()) = col.map(CpuStorage::F32);
                 Ok((CpuStorage::F32(y), shape))
@@ -597,6 +728,8 @@ impl CustomOp2 for Conv2dOp {
 
     fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
         match x.dtype() {
+            #[cfg(target_arch = "x86_64")]
+            DType::F32 if self.layout.direct(&self.geom(x, w)?) => self.bwd_direct(x, w, grad),
             DType::F32 => self.bwd_t::<f32>(x, w, grad),
             DType::F64 => self.bwd_t::<f64>(x, w, grad),
             d => Err(Error::Msg(format!("conv2d backward: unsupported dtype {d:?}"))),

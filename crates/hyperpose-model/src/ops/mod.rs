@@ -22,6 +22,8 @@ use crate::config::Kernels;
 pub mod bn;
 pub mod conv;
 pub mod dense;
+#[cfg(target_arch = "x86_64")]
+mod direct;
 pub(crate) mod gemm;
 pub mod klein;
 pub mod maxpool;
