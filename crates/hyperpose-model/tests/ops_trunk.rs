@@ -54,10 +54,19 @@ const CONV_CASES: &[ConvCase] = &[
     // the tiles, and a stage-1-like plane; `direct_conv_*` below checks that they ran.
     (3, 4, 3, 8, 24, 3, 1, 1),
     (2, 8, 16, 16, 16, 3, 1, 1),
+    // The small-plane kernels' (f32, input channels in eights): a batch of 9 (two vectors
+    // of images, the second padded), stride 2, and a 1×1 projection (`Lanes` only).
+    (9, 16, 8, 8, 13, 3, 2, 1),
+    (3, 8, 4, 4, 7, 1, 2, 0),
 ];
 
-const LAYOUTS: [conv::ConvLayout; 4] =
-    [conv::ConvLayout::Auto, conv::ConvLayout::Batched, conv::ConvLayout::PerImage, conv::ConvLayout::Direct];
+const LAYOUTS: [conv::ConvLayout; 5] = [
+    conv::ConvLayout::Auto,
+    conv::ConvLayout::Batched,
+    conv::ConvLayout::PerImage,
+    conv::ConvLayout::Direct,
+    conv::ConvLayout::Lanes,
+];
 
 /// The fused convolution in `layout` against candle's, in value and in both gradients.
 fn check_conv_against_candle(case: ConvCase, seed: u64, layout: conv::ConvLayout) {
@@ -106,8 +115,13 @@ fn conv_goes_image_by_image_from_64_output_pixels_and_agrees_with_the_batched_ge
 #[test]
 fn per_image_conv_gradients_do_not_depend_on_the_thread_count() {
     // 20 images: 10 groups of 2, each summing its weight gradient in order; per image by gemm
-    // and on the direct kernels.
-    for (cin, w, cout, layout) in [(3, 9, 5, conv::ConvLayout::PerImage), (4, 8, 8, conv::ConvLayout::Direct)] {
+    // and on the direct kernels; and on the small-plane kernels, which split the work by
+    // channels.
+    for (cin, w, cout, layout) in [
+        (3, 9, 5, conv::ConvLayout::PerImage),
+        (4, 8, 8, conv::ConvLayout::Direct),
+        (8, 4, 13, conv::ConvLayout::Lanes),
+    ] {
         conv_gradients_do_not_depend_on_the_thread_count(cin, w, cout, layout);
     }
 }
@@ -133,20 +147,27 @@ fn conv_gradients_do_not_depend_on_the_thread_count(cin: usize, w: usize, cout: 
 }
 
 #[test]
-fn direct_conv_runs_where_the_cpu_has_avx2() {
-    // The profile's region names say which kernel ran (no other test here records one).
-    let x = Var::from_tensor(&rand_t(&[2, 8, 16, 16], 71, DType::F32)).unwrap();
-    let wt = Var::from_tensor(&rand_t(&[16, 8, 3, 3], 72, DType::F32)).unwrap();
-    hyperpose_model::ops::profile::enable(true);
-    conv::conv2d(x.as_tensor(), wt.as_tensor(), 1, 1).unwrap().sum_all().unwrap().backward().unwrap();
-    hyperpose_model::ops::profile::enable(false);
-    let ran: Vec<_> = hyperpose_model::ops::profile::take().iter().map(|e| e.name).collect();
+fn the_avx2_kernels_run_where_the_cpu_has_avx2() {
+    // The profile's region names say which kernel ran (no other test here records one):
+    // a stage-1-like 16×16 plane goes direct, a layer4-like 2×2 plane to the small-plane
+    // kernels, each only on a CPU with AVX2 and FMA.
     #[cfg(target_arch = "x86_64")]
-    if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
-        assert!(ran.contains(&"conv.bwd_direct"), "the direct kernels did not run: {ran:?}");
-        return;
+    let avx2 = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
+    #[cfg(not(target_arch = "x86_64"))]
+    let avx2 = false;
+    for (dims, fast, otherwise) in [
+        ([2, 8, 16, 16], "conv.bwd_direct", "conv.bwd_per_image"),
+        ([16, 8, 2, 2], "conv.bwd_lanes", "conv.bwd_weight"),
+    ] {
+        let x = Var::from_tensor(&rand_t(&dims, 71, DType::F32)).unwrap();
+        let wt = Var::from_tensor(&rand_t(&[16, 8, 3, 3], 72, DType::F32)).unwrap();
+        hyperpose_model::ops::profile::enable(true);
+        conv::conv2d(x.as_tensor(), wt.as_tensor(), 1, 1).unwrap().sum_all().unwrap().backward().unwrap();
+        hyperpose_model::ops::profile::enable(false);
+        let ran: Vec<_> = hyperpose_model::ops::profile::take().iter().map(|e| e.name).collect();
+        let want = if avx2 { fast } else { otherwise };
+        assert!(ran.contains(&want), "{dims:?}: {want} did not run: {ran:?}");
     }
-    assert!(ran.contains(&"conv.bwd_per_image"), "{ran:?}");
 }
 
 #[test]

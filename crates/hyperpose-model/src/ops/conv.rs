@@ -35,11 +35,11 @@ use std::sync::Mutex;
 use candle_core::backend::BackendStorage;
 use rayon::prelude::*;
 
-#[cfg(target_arch = "x86_64")]
-use crate::ops::direct;
 use crate::ops::gemm;
 use crate::ops::profile;
 use crate::ops::storage::{build_par, build_with, cpu_slice, from_vec, with_slice, zero};
+#[cfg(target_arch = "x86_64")]
+use crate::ops::{direct, lanes};
 
 /// Sizes of one convolution.
 #[derive(Debug, Clone, Copy)]
@@ -259,9 +259,11 @@ fn forward<T: WithDType>(x: &[T], w: &[T], g: &Geom) -> (Vec<T>, Option<Vec<T>>)
 /// How [`conv2d_with`] arranges a convolution's gemms.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default)]
 pub enum ConvLayout {
-    /// [`ConvLayout::Direct`] where it applies, else [`ConvLayout::PerImage`] where an image
-    /// has at least [`PER_IMAGE_MIN_PIXELS`] output pixels and the batch holds two images or
-    /// more, [`ConvLayout::Batched`] otherwise. The choice depends on the shapes and the CPU's
+    /// [`ConvLayout::Direct`] where it applies, else [`ConvLayout::Lanes`] where it applies
+    /// to a kernel larger than 1×1 on an input plane of at most [`LANES_MAX_PIXELS`] pixels,
+    /// else
+    /// [`ConvLayout::PerImage`] where an image has at least [`PER_IMAGE_MIN_PIXELS`] output
+    /// pixels and the batch holds two images or more, [`ConvLayout::Batched`] otherwise. The choice depends on the shapes and the CPU's
     /// instruction set alone, never on the thread count, so that a run gives the same numbers
     /// on any machine of one kind.
     #[default]
@@ -274,6 +276,9 @@ pub enum ConvLayout {
     /// a 3×3 kernel at stride 1 and padding 1, rows a multiple of 8 pixels wide and channel
     /// counts multiples of 4. [`ConvLayout::PerImage`] elsewhere.
     Direct,
+    /// The small-plane kernels (`ops::lanes`) where they apply: f32 on a CPU with AVX2 and
+    /// FMA and input channels in eights. [`ConvLayout::Batched`] elsewhere.
+    Lanes,
 }
 
 /// Output pixels per image from which [`ConvLayout::Auto`] goes image by image: at 64² input
@@ -289,7 +294,7 @@ impl ConvLayout {
     fn per_image(self, g: &Geom) -> bool {
         match self {
             ConvLayout::Auto => g.b >= 2 && g.pix() >= PER_IMAGE_MIN_PIXELS,
-            ConvLayout::Batched => false,
+            ConvLayout::Batched | ConvLayout::Lanes => false,
             ConvLayout::PerImage | ConvLayout::Direct => true,
         }
     }
@@ -298,6 +303,34 @@ impl ConvLayout {
     fn direct(self, g: &Geom) -> bool {
         matches!(self, ConvLayout::Auto | ConvLayout::Direct) && direct_fits(g)
     }
+
+    /// Whether an f32 convolution of `g` runs on the small-plane kernels.
+    fn lanes(self, g: &Geom) -> bool {
+        match self {
+            ConvLayout::Auto => g.h * g.w <= LANES_MAX_PIXELS && g.k > 1 && !direct_fits(g) && lanes_fit(g),
+            ConvLayout::Lanes => lanes_fit(g),
+            _ => false,
+        }
+    }
+}
+
+/// Input pixels per image up to which [`ConvLayout::Auto`] takes the small-plane kernels. On
+/// the 2-core AVX2 EPYC they took ResNet-18's layer3 and layer4 3×3 convolutions (8×8 inputs
+/// and smaller) from 1.1–1.5 ms to 0.3–0.5 ms forward, but lost to the per-image gemm on
+/// layer2's strided 16×16 input, whose rearrangement into lanes reads across 16 images'
+/// planes, and on the 1×1 projections, where a pair per position leaves the loop overhead.
+pub const LANES_MAX_PIXELS: usize = 64;
+
+/// Whether the small-plane kernels take `g` on this CPU.
+#[cfg(target_arch = "x86_64")]
+fn lanes_fit(g: &Geom) -> bool {
+    lanes::fits(g.cin)
+}
+
+/// The small-plane kernels are written for x86-64.
+#[cfg(not(target_arch = "x86_64"))]
+fn lanes_fit(_: &Geom) -> bool {
+    false
 }
 
 /// Whether the direct kernels take `g` on this CPU.
@@ -566,6 +599,56 @@ fn backward_direct(
     (dw, dx)
 }
 
+/// The sizes [`lanes`] works with.
+#[cfg(target_arch = "x86_64")]
+fn plane(g: &Geom) -> lanes::Plane {
+    lanes::Plane { h: g.h, w: g.w, ho: g.ho, wo: g.wo, k: g.k, s: g.s, p: g.p }
+}
+
+/// The output `[B, Cout, Ho, Wo]` on the small-plane kernels.
+#[cfg(target_arch = "x86_64")]
+fn forward_lanes(x: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
+    let _p = profile::scope("conv.fwd");
+    let (bp, kk) = (g.b.div_ceil(8) * 8, g.k * g.k);
+    let xl = lanes::to_lanes(x, g.b, g.cin, g.h * g.w, bp);
+    let pairs = lanes::Pairs::forward(&plane(g));
+    // SAFETY: `lanes_fit` checked AVX2 and FMA; the pairs name positions of these planes and
+    // the strides address w [cout, cin, k, k].
+    let yl = unsafe { lanes::positions(&xl, g.cin, bp, &pairs, w, (g.cin * kk, kk), g.cout) };
+    lanes::from_lanes(&yl, g.b, g.cout, g.pix(), bp)
+}
+
+/// (∂w, ∂x) on the small-plane kernels, each as asked for.
+#[cfg(target_arch = "x86_64")]
+fn backward_lanes(
+    x: &[f32],
+    w: &[f32],
+    grad: &[f32],
+    g: &Geom,
+    want_dw: bool,
+    want_dx: bool,
+) -> (Option<Vec<f32>>, Option<Vec<f32>>) {
+    let _p = profile::scope("conv.bwd_lanes");
+    let (bp, kk, pl) = (g.b.div_ceil(8) * 8, g.k * g.k, plane(g));
+    let dyl = lanes::to_lanes(grad, g.b, g.cout, g.pix(), bp);
+    // SAFETY (both): `lanes_fit` checked AVX2, FMA and the input channels; the pairs name
+    // positions of these planes and the strides address w [cout, cin, k, k].
+    let dx = want_dx.then(|| {
+        let dxl =
+            unsafe { lanes::positions(&dyl, g.cout, bp, &lanes::Pairs::adjoint(&pl), w, (kk, g.cin * kk), g.cin) };
+        lanes::from_lanes(&dxl, g.b, g.cin, g.h * g.w, bp)
+    });
+    let dw = want_dw.then(|| {
+        let xc = lanes::to_channels_last(x, g.b, g.cin, g.h * g.w);
+        unsafe { lanes::weight_grad(&dyl, g.cout, bp, &xc, g.b, g.cin, &lanes::Pairs::by_tap(&pl)) }
+    });
+    (dw, dx)
+}
+
+/// An f32 backward pass: `(x, w, grad, geometry, want_dw, want_dx)` to `(∂w, ∂x)`.
+#[cfg(target_arch = "x86_64")]
+type F32Backward = fn(&[f32], &[f32], &[f32], &Geom, bool, bool) -> (Option<Vec<f32>>, Option<Vec<f32>>);
+
 /// The convolution as a candle op: `x [B, Cin, H, W]` ⊛ `w [Cout, Cin, K, K]`.
 struct Conv2dOp {
     stride: usize,
@@ -586,16 +669,20 @@ impl Conv2dOp {
         kept.map(T::cpu_storage_data).transpose()
     }
 
-    /// The backward pass on the direct kernels.
+    /// The backward pass on the f32 kernels `kernel` (direct or small-plane).
     #[cfg(target_arch = "x86_64")]
-    fn bwd_direct(&self, x: &Tensor, w: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
+    fn bwd_f32(
+        &self,
+        x: &Tensor,
+        w: &Tensor,
+        grad: &Tensor,
+        kernel: F32Backward,
+    ) -> Result<(Option<Tensor>, Option<Tensor>)> {
         let g = self.geom(x, w)?;
         let (want_dw, want_dx) = (w.track_op(), x.track_op());
         let (dw, dx) = with_slice::<f32, _>(x, "conv2d backward", |xs| {
             with_slice::<f32, _>(w, "conv2d backward", |ws| {
-                with_slice::<f32, _>(grad, "conv2d backward", |gr| {
-                    Ok(backward_direct(xs, ws, gr, &g, want_dw, want_dx))
-                })
+                with_slice::<f32, _>(grad, "conv2d backward", |gr| Ok(kernel(xs, ws, gr, &g, want_dw, want_dx)))
             })
         })?;
         let dx = dx.map(|v| from_vec(v, x.dims())).transpose()?;
@@ -708,6 +795,10 @@ impl CustomOp2 for Conv2dOp {
                 if self.layout.direct(&g) {
                     return Ok((CpuStorage::F32(forward_direct(x, w, &g)), shape));
                 }
+                #[cfg(target_arch = "x86_64")]
+                if self.layout.lanes(&g) {
+                    return Ok((CpuStorage::F32(forward_lanes(x, w, &g)), shape));
+                }
                 let (y, col) = if self.layout.per_image(&g) { forward_per_image(x, w, &g) } else { forward(x, w, &g) };
                 *self.col.lock().unwrap_or_else(|e| e.into_inner()) = col.map(CpuStorage::F32);
                 Ok((CpuStorage::F32(y), shape))
@@ -729,7 +820,9 @@ impl CustomOp2 for Conv2dOp {
     fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
         match x.dtype() {
             #[cfg(target_arch = "x86_64")]
-            DType::F32 if self.layout.direct(&self.geom(x, w)?) => self.bwd_direct(x, w, grad),
+            DType::F32 if self.layout.direct(&self.geom(x, w)?) => self.bwd_f32(x, w, grad, backward_direct),
+            #[cfg(target_arch = "x86_64")]
+            DType::F32 if self.layout.lanes(&self.geom(x, w)?) => self.bwd_f32(x, w, grad, backward_lanes),
             DType::F32 => self.bwd_t::<f32>(x, w, grad),
             DType::F64 => self.bwd_t::<f64>(x, w, grad),
             d => Err(Error::Msg(format!("conv2d backward: unsupported dtype {d:?}"))),

@@ -26,6 +26,8 @@ pub mod dense;
 mod direct;
 pub(crate) mod gemm;
 pub mod klein;
+#[cfg(target_arch = "x86_64")]
+mod lanes;
 pub mod maxpool;
 pub mod mlp;
 pub mod outer;
