@@ -174,8 +174,9 @@ pub(crate) fn from_lanes(v: &[f32], b: usize, c: usize, p: usize, bp: usize) -> 
     x
 }
 
-/// One tile of [`positions`]: `RR` output channels from `r0` by `V` image vectors from `b0`
-/// at output position `q`.
+/// One tile of [`positions`]: `RR` output channels from `r0` by `V` image vectors from `b0`,
+/// at the output position whose pairs are `pairs`, the weight of output `r`, input `c` and
+/// tap `t` at `w[r·so + c·si + t·st]`.
 #[allow(clippy::too_many_arguments)]
 #[inline(always)]
 unsafe fn positions_tile<const RR: usize, const V: usize>(
@@ -184,7 +185,7 @@ unsafe fn positions_tile<const RR: usize, const V: usize>(
     bp: usize,
     pairs: &[(u32, u32)],
     w: *const f32,
-    (so, si): (usize, usize),
+    (so, si, st): (usize, usize, usize),
     r0: usize,
     b0: usize,
 ) -> [[__m256; V]; RR] {
@@ -197,8 +198,9 @@ unsafe fn positions_tile<const RR: usize, const V: usize>(
             for v in 0..V {
                 xv[v] = _mm256_loadu_ps(x.add(8 * v));
             }
+            let wt = wc.add(t as usize * st);
             for r in 0..RR {
-                let s = _mm256_broadcast_ss(&*wc.add(r * so + t as usize));
+                let s = _mm256_broadcast_ss(&*wt.add(r * so));
                 for v in 0..V {
                     acc[r][v] = _mm256_fmadd_ps(xv[v], s, acc[r][v]);
                 }
@@ -251,15 +253,37 @@ unsafe fn positions_channels(
     r0: usize,
     dst: SendPtr<f32>,
 ) {
-    let (ip, wq, out) = (inp.as_ptr(), w.as_ptr(), dst.ptr());
+    let (so, si) = strides;
+    let kk = pairs.list.iter().map(|&(t, _)| t as usize + 1).max().unwrap_or(0);
+    let rows = (n_out - r0).min(R);
+    // The task's weights in the order the tiles read them, `[n_in, kk, R]`: six broadcasts
+    // from one 24-byte run instead of six rows up to 9 KB apart, re-read at every position.
+    // Packing pays where the task reads its weights at many positions: layer3's 16 (0.51
+    // against 0.75 ms forward on two cores), not layer4's 4 (0.60 against 0.46 ms).
+    let pack_them = pairs.len() >= 8;
+    let mut packed = vec![0.0f32; if pack_them { n_in * kk * R } else { 0 }];
+    // Read along the weight's rows: a row's taps are adjacent, and its inputs too in the
+    // forward pass (so > si), the tile's rows in the input gradient's.
+    let pack = |r: usize, c: usize, p: &mut [f32]| {
+        for t in 0..kk {
+            p[(c * kk + t) * R + r] = w[(r0 + r) * so + c * si + t];
+        }
+    };
+    if pack_them && so > si {
+        (0..rows).for_each(|r| (0..n_in).for_each(|c| pack(r, c, &mut packed)));
+    } else if pack_them {
+        (0..n_in).for_each(|c| (0..rows).for_each(|r| pack(r, c, &mut packed)));
+    }
+    let (wq, ws, wr) = if pack_them { (packed.as_ptr(), (1, kk * R, R), r0) } else { (w.as_ptr(), (so, si, 1), 0) };
+    let (ip, out) = (inp.as_ptr(), dst.ptr());
     for q in 0..pairs.len() {
         let pq = pairs.of(q);
         let mut r = r0;
-        while r < (r0 + R).min(n_out) {
+        while r < r0 + rows {
             let mut b0 = 0;
             macro_rules! tile {
                 ($rr:literal, $v:literal) => {{
-                    let acc = positions_tile::<$rr, $v>(ip, n_in, bp, pq, wq, strides, r, b0);
+                    let acc = positions_tile::<$rr, $v>(ip, n_in, bp, pq, wq, ws, r - wr, b0);
                     for i in 0..$rr {
                         for v in 0..$v {
                             _mm256_storeu_ps(out.add((q * n_out + r + i) * bp + b0 + 8 * v), acc[i][v]);
@@ -267,7 +291,7 @@ unsafe fn positions_channels(
                     }
                 }};
             }
-            let rr = match (r0 + R).min(n_out) - r {
+            let rr = match r0 + rows - r {
                 6.. => 6,
                 4 | 5 => 4,
                 2 | 3 => 2,
