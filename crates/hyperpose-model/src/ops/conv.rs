@@ -18,9 +18,9 @@
 //! (backward) between `[B, Cout, P]` and `[Cout, B·P]`. The gemms run on rayon's threads;
 //! im2col and col2im are parallel over rows and image planes.
 //!
-//! **Direct**, for the 3×3 stride-1 convolutions of the first two stages in f32 on an AVX2
-//! CPU: `ops::direct`'s kernels read the zero-padded image in place, with no column matrix,
-//! images in parallel as per image. On the 2-core AVX2 EPYC they run at 70–77 GFLOP/s on one
+//! **Direct**, for the 3×3 stride-1 convolutions of the first two stages and the stem in f32
+//! on an AVX2 CPU: `ops::direct`'s kernels read the zero-padded image in place, with no
+//! column matrix, images in parallel as per image. On the 2-core AVX2 EPYC they run at 70–77 GFLOP/s on one
 //! core where `gemm` ran these shapes at 53–62 with its columns already in cache
 //! (docs/performance.md).
 //!
@@ -273,8 +273,9 @@ pub enum ConvLayout {
     /// One single-threaded gemm per image, images in parallel.
     PerImage,
     /// The direct kernels (`ops::direct`) where they apply: f32 on a CPU with AVX2 and FMA,
-    /// a 3×3 kernel at stride 1 and padding 1, rows a multiple of 8 pixels wide and channel
-    /// counts multiples of 4. [`ConvLayout::PerImage`] elsewhere.
+    /// output rows a multiple of 8 pixels wide, output channels in eights, and either stride
+    /// 1 with "same" padding and input channels in fours, or stride 2 and an input that needs
+    /// no gradient (the stem). [`ConvLayout::PerImage`] elsewhere.
     Direct,
     /// The small-plane kernels (`ops::lanes`) where they apply: f32 on a CPU with AVX2 and
     /// FMA and input channels in eights. [`ConvLayout::Batched`] elsewhere.
@@ -299,15 +300,16 @@ impl ConvLayout {
         }
     }
 
-    /// Whether an f32 convolution of `g` runs on the direct kernels.
-    fn direct(self, g: &Geom) -> bool {
-        matches!(self, ConvLayout::Auto | ConvLayout::Direct) && direct_fits(g)
+    /// Whether an f32 convolution of `g` runs on the direct kernels (`grad_input`: whether
+    /// its input gradient is wanted).
+    fn direct(self, g: &Geom, grad_input: bool) -> bool {
+        matches!(self, ConvLayout::Auto | ConvLayout::Direct) && direct_fits(g, grad_input)
     }
 
     /// Whether an f32 convolution of `g` runs on the small-plane kernels.
-    fn lanes(self, g: &Geom) -> bool {
+    fn lanes(self, g: &Geom, grad_input: bool) -> bool {
         match self {
-            ConvLayout::Auto => g.h * g.w <= LANES_MAX_PIXELS && g.k > 1 && !direct_fits(g) && lanes_fit(g),
+            ConvLayout::Auto => g.h * g.w <= LANES_MAX_PIXELS && g.k > 1 && !direct_fits(g, grad_input) && lanes_fit(g),
             ConvLayout::Lanes => lanes_fit(g),
             _ => false,
         }
@@ -333,16 +335,22 @@ fn lanes_fit(_: &Geom) -> bool {
     false
 }
 
-/// Whether the direct kernels take `g` on this CPU.
+/// Whether the direct kernels take `g` on this CPU, with its input gradient if `grad_input`.
 #[cfg(target_arch = "x86_64")]
-fn direct_fits(g: &Geom) -> bool {
-    g.k == 3 && g.s == 1 && g.p == 1 && direct::fits(g.cin, g.cout, g.h, g.w) && super::skinny::available()
+fn direct_fits(g: &Geom, grad_input: bool) -> bool {
+    window(g).fits(g.cout, grad_input) && super::skinny::available()
 }
 
 /// The direct kernels are written for x86-64.
 #[cfg(not(target_arch = "x86_64"))]
-fn direct_fits(_: &Geom) -> bool {
+fn direct_fits(_: &Geom, _: bool) -> bool {
     false
+}
+
+/// One image's window for [`direct`].
+#[cfg(target_arch = "x86_64")]
+fn window(g: &Geom) -> direct::Window {
+    direct::Window { c_in: g.cin, h: g.h, w: g.w, k: g.k, s: g.s, p: g.p }
 }
 
 /// A scratch buffer for one image's column matrix.
@@ -543,14 +551,15 @@ fn backward_per_image<T: WithDType>(
 fn forward_direct(x: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
     let _p = profile::scope("conv.fwd");
     let (out, img) = (g.cout * g.pix(), g.cin * g.h * g.w);
-    let wpk = direct::pack(w, g.cout, g.cin, false);
+    let (win, kk) = (window(g), g.k * g.k);
+    let wpk = direct::pack(w, g.cout, g.cin, kk, false);
     let n = g.b * out;
     let mut y = Vec::with_capacity(n);
     y.spare_capacity_mut()[..n].par_chunks_mut(out).enumerate().for_each_init(Vec::new, |xp, (b, yb)| {
-        direct::pad(&x[b * img..][..img], g.cin, g.h, g.w, xp);
+        win.pad(&x[b * img..][..img], xp);
         // SAFETY: `direct_fits` checked AVX2, FMA and the sizes; yb holds the image's
         // cout·pix outputs, all of which the kernel writes.
-        unsafe { direct::forward(xp, &wpk, g.cin, g.cout, g.h, g.w, yb.as_mut_ptr() as *mut f32) };
+        unsafe { direct::forward(&win, xp, &wpk, g.cout, yb.as_mut_ptr() as *mut f32) };
     });
     // SAFETY: every image's block was written, and the blocks cover 0..n.
     unsafe { y.set_len(n) };
@@ -571,7 +580,9 @@ fn backward_direct(
 ) -> (Option<Vec<f32>>, Option<Vec<f32>>) {
     let _p = profile::scope("conv.bwd_direct");
     let (img_in, img_out) = (g.cin * g.h * g.w, g.cout * g.pix());
-    let adjoint = if want_dx { direct::pack(w, g.cout, g.cin, true) } else { Vec::new() };
+    let (win, kk) = (window(g), g.k * g.k);
+    let adjoint = if want_dx { direct::pack(w, g.cout, g.cin, kk, true) } else { Vec::new() };
+    let aw = win.adjoint(g.cout);
     let (dwt, dx) = grouped_backward(
         g,
         want_dw,
@@ -581,13 +592,13 @@ fn backward_direct(
             let gb = &grad[b * img_out..][..img_out];
             // SAFETY (both kernels): `direct_fits` checked AVX2, FMA and the sizes.
             if let Some((dwt, accumulate)) = dwt {
-                direct::pad(&x[b * img_in..][..img_in], g.cin, g.h, g.w, pad);
+                win.pad(&x[b * img_in..][..img_in], pad);
                 direct::transpose(gb, g.cout, g.pix(), dyt);
-                unsafe { direct::weight_grad(pad, dyt, g.cin, g.cout, g.h, g.w, dwt, accumulate) };
+                unsafe { direct::weight_grad(&win, pad, dyt, g.cout, dwt, accumulate) };
             }
             if let Some(dxb) = dxb {
-                direct::pad(gb, g.cout, g.h, g.w, pad);
-                unsafe { direct::forward(pad, &adjoint, g.cout, g.cin, g.h, g.w, dxb.as_mut_ptr()) };
+                aw.pad(gb, pad);
+                unsafe { direct::forward(&aw, pad, &adjoint, g.cin, dxb.as_mut_ptr()) };
             }
         },
     );
@@ -656,6 +667,9 @@ struct Conv2dOp {
     layout: ConvLayout,
     /// The forward pass's column matrix, taken by the (first) backward pass.
     col: Mutex<Option<CpuStorage>>,
+    /// Whether the input is tracked, so that the backward pass owes its gradient: the layout
+    /// is chosen once, in the forward pass, for both.
+    grad_input: bool,
 }
 
 impl Conv2dOp {
@@ -792,11 +806,11 @@ impl CustomOp2 for Conv2dOp {
             (CpuStorage::F32(_), CpuStorage::F32(_)) => {
                 let (x, w) = (cpu_slice::<f32>(s1, l1, "conv2d")?, cpu_slice::<f32>(s2, l2, "conv2d")?);
                 #[cfg(target_arch = "x86_64")]
-                if self.layout.direct(&g) {
+                if self.layout.direct(&g, self.grad_input) {
                     return Ok((CpuStorage::F32(forward_direct(x, w, &g)), shape));
                 }
                 #[cfg(target_arch = "x86_64")]
-                if self.layout.lanes(&g) {
+                if self.layout.lanes(&g, self.grad_input) {
                     return Ok((CpuStorage::F32(forward_lanes(x, w, &g)), shape));
                 }
                 let (y, col) = if self.layout.per_image(&g) { forward_per_image(x, w, &g) } else { forward(x, w, &g) };
@@ -820,9 +834,13 @@ impl CustomOp2 for Conv2dOp {
     fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
         match x.dtype() {
             #[cfg(target_arch = "x86_64")]
-            DType::F32 if self.layout.direct(&self.geom(x, w)?) => self.bwd_f32(x, w, grad, backward_direct),
+            DType::F32 if self.layout.direct(&self.geom(x, w)?, self.grad_input) => {
+                self.bwd_f32(x, w, grad, backward_direct)
+            }
             #[cfg(target_arch = "x86_64")]
-            DType::F32 if self.layout.lanes(&self.geom(x, w)?) => self.bwd_f32(x, w, grad, backward_lanes),
+            DType::F32 if self.layout.lanes(&self.geom(x, w)?, self.grad_input) => {
+                self.bwd_f32(x, w, grad, backward_lanes)
+            }
             DType::F32 => self.bwd_t::<f32>(x, w, grad),
             DType::F64 => self.bwd_t::<f64>(x, w, grad),
             d => Err(Error::Msg(format!("conv2d backward: unsupported dtype {d:?}"))),
@@ -841,5 +859,6 @@ pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<T
 /// differ in speed (`hyperpose bench train-step --profile` shows the convolutions' share).
 pub fn conv2d_with(x: &Tensor, w: &Tensor, stride: usize, padding: usize, layout: ConvLayout) -> Result<Tensor> {
     Geom::new(x.dims(), w.dims(), stride, padding)?;
-    x.contiguous()?.apply_op2(&w.contiguous()?, Conv2dOp { stride, padding, layout, col: Mutex::new(None) })
+    let op = Conv2dOp { stride, padding, layout, col: Mutex::new(None), grad_input: x.track_op() };
+    x.contiguous()?.apply_op2(&w.contiguous()?, op)
 }
