@@ -212,12 +212,15 @@ unsafe fn forward_tile<const V: usize>(
 /// multiply-add at a time.
 ///
 /// # Safety
-/// The CPU must support AVX2 and FMA; the window must [`fit`](Window::fits) `c_out`, `xp`
-/// hold [`Window::padded_len`] values, `wpk` `c_out·c_in·k²` and `y` `c_out·ho·wo`.
+/// The CPU must support AVX2 and FMA; the window must [`fit`](Window::fits) (with `c_out`
+/// a multiple of [`CO`] here), `xp` hold [`Window::padded_len`] values, `wpk` `c_out·c_in·k²`
+/// and `y` `c_out·ho·wo`.
 #[target_feature(enable = "avx2,fma")]
 pub(crate) unsafe fn forward(win: &Window, xp: &[f32], wpk: &[f32], c_out: usize, y: *mut f32) {
     let kk = win.k * win.k;
-    debug_assert!(win.fits(c_out, false) && xp.len() >= win.padded_len() && wpk.len() >= c_out * win.c_in * kk);
+    // The input gradient runs this from `c_out` to `c_in` channels, a multiple of CO only.
+    debug_assert!(win.fits(c_out.div_ceil(8) * 8, false) && c_out % CO == 0);
+    debug_assert!(xp.len() >= win.padded_len() && wpk.len() >= c_out * win.c_in * kk);
     let pix = win.ho() * win.wo();
     let (off, taps) = (win.vector_offsets(), win.taps());
     let nv = off.len();
