@@ -37,16 +37,20 @@ const WINDOW: usize = 20;
 /// measured 1.3e-5).
 const FIRST_TOL: f64 = 1e-4;
 /// Largest allowed |loss_fused − loss_candle| at any single iteration (losses fall from 4.75 to
-/// ≈ 0.02; measured up to 6.2e-2, on batches where both are ≈ 0.1–0.2).
-const LOSS_TOL: f64 = 0.2;
+/// ≈ 0.02; measured up to 6.2e-2 on batches where both are ≈ 0.1–0.2 with the gemm
+/// convolutions, 0.27 at iteration 30, where both fall through 0.8–1.0, since the direct and
+/// small-plane kernels sum in other orders; their one-step gradients agree with candle's as
+/// the gemm's did, to 5e-4, [`one_step_gradients_agree`]).
+const LOSS_TOL: f64 = 0.4;
 /// Largest allowed relative difference of the mean loss over a window of [`WINDOW`]
 /// iterations.
 const WINDOW_TOL: f64 = 0.1;
 /// Largest allowed ‖w_fused − w_candle‖₂ / ‖w_candle − w_init‖₂ per parameter tensor: the
 /// paths' disagreement relative to how far training moved the tensor. (Not the largest
 /// entry: entries whose gradient is at rounding level take Adam steps of ±lr with a sign
-/// set by the rounding, so single entries differ by as much as they moved.)
-const WEIGHT_TOL: f64 = 0.5;
+/// set by the rounding, so single entries differ by as much as they moved. Measured 0.47, in
+/// layer1's batch norm, with the direct and small-plane kernels.)
+const WEIGHT_TOL: f64 = 0.75;
 
 fn config(kernels: Kernels) -> TrainConfig {
     config_in(kernels, Precision::F32, ITERATIONS_F32)
