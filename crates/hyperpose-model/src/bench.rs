@@ -98,6 +98,117 @@ pub fn train_step_kernels(b: &TrainStepBench, kernels: Kernels) -> Result<Vec<f6
     Ok(times)
 }
 
+/// One convolution shape of a ResNet-18 trunk timed in one layout ([`conv_layers`]).
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct ConvLine {
+    /// Where it sits: `stem`, `layer1` (all of its convolutions), `layer2.0.conv1`, ….
+    pub layer: String,
+    /// How many convolutions of this shape the trunk runs.
+    pub count: usize,
+    /// Input `[B, Cin, H, W]`.
+    pub input: [usize; 4],
+    /// Weight `[Cout, Cin, K, K]`.
+    pub weight: [usize; 4],
+    /// Stride.
+    pub stride: usize,
+    /// Zero padding.
+    pub padding: usize,
+    /// The layout asked for (`ConvLayout`, in its `Debug` spelling).
+    pub layout: String,
+    /// The kernels that ran it ([`crate::ops::conv::kernel_for`]).
+    pub kernel: &'static str,
+    /// Median seconds of the forward pass.
+    pub forward_s: f64,
+    /// Median seconds of the backward pass: both gradients (the stem's input gets none, as
+    /// in training), with candle's seeding of the output gradient by ones.
+    pub backward_s: f64,
+    /// Dense GFLOP of the forward pass, `2·B·Cout·Ho·Wo·Cin·K²` (the skipped padding taps
+    /// of the small-plane kernels counted, as per-layer figures are quoted).
+    pub gflop: f64,
+}
+
+/// A convolution of the trunk: where it sits, how many of its shape, input and weight dims,
+/// stride and padding.
+type ConvShape = (String, usize, [usize; 4], [usize; 4], usize, usize);
+
+/// ResNet-18's distinct convolution shapes at `width` channels, `size`² input and batch `b`.
+fn resnet18_convs(width: usize, size: usize, b: usize) -> Vec<ConvShape> {
+    let half = |s: usize| (s + 2 - 3) / 2 + 1;
+    // The stem (7×7 at stride 2, padding 3) halves the image, the max pool (3×3 at stride 2,
+    // padding 1) halves it again.
+    let mut s = half((size - 1) / 2 + 1);
+    let mut v = vec![
+        ("stem".to_string(), 1, [b, 3, size, size], [width, 3, 7, 7], 2, 3),
+        ("layer1".to_string(), 4, [b, width, s, s], [width, width, 3, 3], 1, 1),
+    ];
+    let mut c = width;
+    for l in 2..=4 {
+        let (co, so) = (2 * c, half(s));
+        v.push((format!("layer{l}.0.conv1"), 1, [b, c, s, s], [co, c, 3, 3], 2, 1));
+        v.push((format!("layer{l}.0.downsample"), 1, [b, c, s, s], [co, c, 1, 1], 2, 0));
+        v.push((format!("layer{l}"), 3, [b, co, so, so], [co, co, 3, 3], 1, 1));
+        (c, s) = (co, so);
+    }
+    v
+}
+
+/// Each of ResNet-18's convolution shapes (`width` channels, `size`² f32 input, batch
+/// `batch`) in each of `layouts`: the median of `runs` forward and backward passes after one
+/// warm-up, on random values.
+pub fn conv_layers(
+    width: usize,
+    size: usize,
+    batch: usize,
+    runs: usize,
+    layouts: &[crate::ops::conv::ConvLayout],
+) -> Result<Vec<ConvLine>> {
+    use crate::ops::conv::{conv2d_with, kernel_for};
+    use candle_core::{DType, Tensor, Var};
+    if width == 0 || size < 32 || batch == 0 || runs == 0 {
+        return Err(ModelError::Invalid(format!(
+            "bench conv: needs a width, an image of 32 pixels or more, a batch and a run (got width {width}, size {size}, batch {batch}, runs {runs})"
+        )));
+    }
+    let dev = Device::Cpu;
+    let mut lines = Vec::new();
+    for (layer, count, xd, wd, stride, padding) in resnet18_convs(width, size, batch) {
+        let x = Var::from_tensor(&Tensor::randn(0f32, 1.0, &xd, &dev)?)?;
+        let w = Var::from_tensor(&Tensor::randn(0f32, 0.1, &wd, &dev)?)?;
+        // The stem's input is the image, which takes no gradient.
+        let grad_input = layer != "stem";
+        let xt = if grad_input { x.as_tensor().clone() } else { x.as_tensor().detach() };
+        let ho = (xd[2] + 2 * padding - wd[2]) / stride + 1;
+        let gflop = 2.0 * (xd[0] * wd[0] * ho * ho * wd[1] * wd[2] * wd[3]) as f64 / 1e9;
+        for &layout in layouts {
+            let (mut fwd, mut bwd) = (Vec::new(), Vec::new());
+            for run in 0..=runs {
+                let t0 = Instant::now();
+                let y = conv2d_with(&xt, w.as_tensor(), stride, padding, layout)?;
+                let t1 = Instant::now();
+                y.backward()?;
+                if run > 0 {
+                    fwd.push((t1 - t0).as_secs_f64());
+                    bwd.push(t1.elapsed().as_secs_f64());
+                }
+            }
+            lines.push(ConvLine {
+                layer: layer.clone(),
+                count,
+                input: xd,
+                weight: wd,
+                stride,
+                padding,
+                layout: format!("{layout:?}"),
+                kernel: kernel_for(&xd, &wd, stride, padding, layout, DType::F32, grad_input)?,
+                forward_s: median(&fwd),
+                backward_s: median(&bwd),
+                gflop,
+            });
+        }
+    }
+    Ok(lines)
+}
+
 /// One region of a [`train_step_profile`], per step.
 #[derive(Debug, Clone, PartialEq, serde::Serialize)]
 pub struct RegionLine {

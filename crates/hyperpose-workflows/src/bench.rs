@@ -85,6 +85,37 @@ pub fn kernels_by_name(name: &str) -> Result<Kernels> {
     })
 }
 
+/// Each of ResNet-18's convolution shapes (`width` channels, `size`² input, batch `batch`)
+/// timed in each of `layouts` (comma-separated: auto, batched, per-image, direct, lanes), one
+/// line per shape and layout.
+pub fn conv_lines(width: usize, size: usize, batch: usize, runs: usize, layouts: &str) -> Result<Vec<Value>> {
+    use hyperpose_model::ops::conv::ConvLayout;
+    let layouts = layouts
+        .split(',')
+        .map(|l| {
+            Ok(match l.trim() {
+                "auto" => ConvLayout::Auto,
+                "batched" => ConvLayout::Batched,
+                "per-image" => ConvLayout::PerImage,
+                "direct" => ConvLayout::Direct,
+                "lanes" => ConvLayout::Lanes,
+                other => anyhow::bail!(
+                    "--layouts: unknown layout `{other}` (expected auto, batched, per-image, direct or lanes)"
+                ),
+            })
+        })
+        .collect::<Result<Vec<_>>>()?;
+    let mut lines = Vec::new();
+    for c in hyperpose_model::bench::conv_layers(width, size, batch, runs, &layouts)? {
+        let mut line = serde_json::to_value(&c)?;
+        line["bench"] = json!("conv");
+        line["gflops_forward"] = json!(c.gflop / c.forward_s);
+        line["command"] = json!(std::env::args().collect::<Vec<_>>().join(" "));
+        lines.push(line);
+    }
+    Ok(lines)
+}
+
 /// The spec's line with the timings (`median_s`, `runs_s`) added.
 fn with_times(mut line: Value, times: &[f64]) -> Value {
     line["median_s"] = json!(median(times));

@@ -1,5 +1,5 @@
-//! `hyperpose bench train-step`: the step benchmark's flags reach the model it times, and a
-//! bad value is a clear error rather than a panic.
+//! `hyperpose bench train-step` and `bench conv`: the benchmarks' flags reach what they time,
+//! and a bad value is a clear error rather than a panic.
 
 use std::process::{Command, Output};
 
@@ -83,4 +83,38 @@ fn candle_runs_element_wise_ops_on_the_calling_thread_unless_told_otherwise() {
     };
     assert_eq!(threads(None), 1);
     assert_eq!(threads(Some("3")), 3, "the user's choice stands");
+}
+
+#[test]
+fn conv_times_every_trunk_shape_in_each_layout_and_names_the_kernels() {
+    let args = ["bench", "conv", "--backbone-width", "8", "--size", "32", "--batch", "2", "--runs", "1"];
+    let o = hyperpose(&[&args[..], &["--layouts", "auto,batched"]].concat());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let lines: Vec<serde_json::Value> =
+        String::from_utf8(o.stdout).unwrap().lines().map(|l| serde_json::from_str(l).expect("a JSON line")).collect();
+    // The stem, layer1, and per later stage its strided conv, its projection and the rest.
+    assert_eq!(lines.len(), 11 * 2);
+    let count: u64 = lines.iter().filter(|v| v["layout"] == "Auto").map(|v| v["count"].as_u64().unwrap()).sum();
+    assert_eq!(count, 20, "ResNet-18 has 20 convolutions");
+    let stem = &lines[0];
+    assert_eq!(
+        (stem["layer"].as_str(), stem["input"][1].as_u64(), stem["weight"][2].as_u64()),
+        (Some("stem"), Some(3), Some(7))
+    );
+    for v in &lines {
+        assert!(v["forward_s"].as_f64().unwrap() > 0.0 && v["backward_s"].as_f64().unwrap() > 0.0, "{v}");
+        if v["layout"] == "Batched" {
+            assert_eq!(v["kernel"], "batched", "{v}");
+        }
+    }
+    // layer1 at 32² input: 8×8 planes, rows of one vector: direct on an AVX2 CPU.
+    #[cfg(target_arch = "x86_64")]
+    let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
+    #[cfg(not(target_arch = "x86_64"))]
+    let avx2 = false;
+    let layer1 = lines.iter().find(|v| v["layer"] == "layer1" && v["layout"] == "Auto").unwrap();
+    assert_eq!(layer1["kernel"], if avx2 { "direct" } else { "per_image" }, "{layer1}");
+    let o = hyperpose(&[&args[..], &["--layouts", "auto,fastest"]].concat());
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("unknown layout `fastest`") && !err.contains("panicked"), "{err}");
 }

@@ -855,6 +855,32 @@ pub fn conv2d(x: &Tensor, w: &Tensor, stride: usize, padding: usize) -> Result<T
     conv2d_with(x, w, stride, padding, ConvLayout::Auto)
 }
 
+/// The kernels that run a convolution of `x_dims` by `w_dims` in `dtype` under `layout`:
+/// `"direct"`, `"lanes"`, `"per_image"` or `"batched"` (`grad_input`: whether the input's
+/// gradient is wanted, which rules the direct kernels out at stride 2). For benchmarks and
+/// profiles that report what ran.
+pub fn kernel_for(
+    x_dims: &[usize],
+    w_dims: &[usize],
+    stride: usize,
+    padding: usize,
+    layout: ConvLayout,
+    dtype: DType,
+    grad_input: bool,
+) -> Result<&'static str> {
+    let g = Geom::new(x_dims, w_dims, stride, padding)?;
+    let f32 = dtype == DType::F32;
+    Ok(if f32 && layout.direct(&g, grad_input) {
+        "direct"
+    } else if f32 && layout.lanes(&g, grad_input) {
+        "lanes"
+    } else if layout.per_image(&g) {
+        "per_image"
+    } else {
+        "batched"
+    })
+}
+
 /// [`conv2d`] with its gemms arranged as `layout` says: the layouts agree to rounding, and
 /// differ in speed (`hyperpose bench train-step --profile` shows the convolutions' share).
 pub fn conv2d_with(x: &Tensor, w: &Tensor, stride: usize, padding: usize, layout: ConvLayout) -> Result<Tensor> {

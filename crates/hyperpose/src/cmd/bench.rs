@@ -1,6 +1,6 @@
 //! `hyperpose bench`.
 
-use hyperpose_workflows::bench::{density_line, parity_line, train_step_lines, StepSpec};
+use hyperpose_workflows::bench::{conv_lines, density_line, parity_line, train_step_lines, StepSpec};
 
 /// Time a training step or a grid density; prints `{"median_s": …, …}`.
 #[derive(clap::Args, Debug)]
@@ -119,6 +119,28 @@ pub enum What {
         #[arg(long, default_value_t = 3)]
         level: u32,
     },
+    /// Each of ResNet-18's convolution shapes, forward and backward, in each layout asked
+    /// for: one JSON line per shape and layout with the kernels that ran it (`kernel`), the
+    /// median seconds (`forward_s`, `backward_s`) and the dense forward GFLOP/s. The
+    /// layouts: auto (what training uses), batched and per-image (im2col + gemm), direct and
+    /// lanes (the AVX2 kernels; where they do not apply, per-image and batched run).
+    Conv {
+        /// Channels of the first stage (64: torchvision's; the tuned config's is 32).
+        #[arg(long, default_value_t = hyperpose_model::resnet::TORCHVISION_WIDTH)]
+        backbone_width: usize,
+        /// Image side in pixels.
+        #[arg(long, default_value_t = 64)]
+        size: usize,
+        /// Batch size.
+        #[arg(long, default_value_t = 16)]
+        batch: usize,
+        /// Timed passes per shape and layout (after one warm-up).
+        #[arg(long, default_value_t = 20)]
+        runs: usize,
+        /// Comma-separated layouts: auto, batched, per-image, direct, lanes.
+        #[arg(long, default_value = "auto,per-image,batched")]
+        layouts: String,
+    },
     /// The SYMSOL-lite benchmark (docs/results.md): HyperPosePDF against IPDF at an equal
     /// wall-clock budget; JSON, a Markdown table and side-by-side plots.
     Quality(super::quality::Args),
@@ -135,6 +157,9 @@ pub fn run(args: Args) -> anyhow::Result<()> {
         What::TrainStep { model, batch, queries, query_mode, runs, device, kernels, profile } => {
             let spec = StepSpec { query_mode, ..model.spec(batch, queries, device) };
             train_step_lines(&spec, runs, &kernels, profile)?
+        }
+        What::Conv { backbone_width, size, batch, runs, layouts } => {
+            conv_lines(backbone_width, size, batch, runs, &layouts)?
         }
         What::Density { level, runs, device, checkpoint } => {
             vec![density_line(level, runs, &device, checkpoint.as_deref())?]
