@@ -199,15 +199,26 @@ unsafe fn positions_tile<const RR: usize, const V: usize>(
                 xv[v] = _mm256_loadu_ps(x.add(8 * v));
             }
             let wt = wc.add(t as usize * st);
-            for r in 0..RR {
-                let s = _mm256_broadcast_ss(&*wt.add(r * so));
-                for v in 0..V {
-                    acc[r][v] = _mm256_fmadd_ps(xv[v], s, acc[r][v]);
-                }
-            }
+            fma_rows(&mut acc, &xv, |r| wt.add(r * so));
         }
     }
     acc
+}
+
+/// `acc[r][v] += xv[v]·*s(r)`: the tiles' step, a broadcast scalar per row against the
+/// loaded vectors, one fused multiply-add each.
+#[inline(always)]
+unsafe fn fma_rows<const RR: usize, const V: usize>(
+    acc: &mut [[__m256; V]; RR],
+    xv: &[__m256; V],
+    s: impl Fn(usize) -> *const f32,
+) {
+    for r in 0..RR {
+        let b = _mm256_broadcast_ss(&*s(r));
+        for v in 0..V {
+            acc[r][v] = _mm256_fmadd_ps(xv[v], b, acc[r][v]);
+        }
+    }
 }
 
 /// `out [Q, n_out, bp]` with `out[q, r, b] = Σ_c Σ_(t,p)∈pairs(q) inp[p, c, b]·w[r·so + c·si + t]`
@@ -340,12 +351,7 @@ unsafe fn weight_tile<const RR: usize, const V: usize>(
             for v in 0..V {
                 xv[v] = _mm256_loadu_ps(xi.add(bi * c_in + 8 * v));
             }
-            for r in 0..RR {
-                let s = _mm256_broadcast_ss(&*g.add(r * bp + bi));
-                for v in 0..V {
-                    acc[r][v] = _mm256_fmadd_ps(xv[v], s, acc[r][v]);
-                }
-            }
+            fma_rows(&mut acc, &xv, |r| g.add(r * bp + bi));
         }
     }
     acc
