@@ -300,20 +300,36 @@ impl ConvLayout {
         }
     }
 
-    /// Whether an f32 convolution of `g` runs on the direct kernels (`grad_input`: whether
-    /// its input gradient is wanted).
-    fn direct(self, g: &Geom, grad_input: bool) -> bool {
-        matches!(self, ConvLayout::Auto | ConvLayout::Direct) && direct_fits(g, grad_input)
-    }
-
-    /// Whether an f32 convolution of `g` runs on the small-plane kernels.
-    fn lanes(self, g: &Geom, grad_input: bool) -> bool {
-        match self {
-            ConvLayout::Auto => g.h * g.w <= LANES_MAX_PIXELS && g.k > 1 && !direct_fits(g, grad_input) && lanes_fit(g),
-            ConvLayout::Lanes => lanes_fit(g),
-            _ => false,
+    /// The kernels that run a convolution of `g` (`f32`: in f32; `grad_input`: whether its
+    /// input gradient is wanted, which rules the direct kernels out at stride 2). The forward
+    /// and the backward pass both ask this, so they agree.
+    fn kernel(self, g: &Geom, f32: bool, grad_input: bool) -> Kernel {
+        let direct = f32 && matches!(self, ConvLayout::Auto | ConvLayout::Direct) && direct_fits(g, grad_input);
+        let lanes = f32
+            && match self {
+                ConvLayout::Auto => g.h * g.w <= LANES_MAX_PIXELS && g.k > 1 && lanes_fit(g),
+                ConvLayout::Lanes => lanes_fit(g),
+                _ => false,
+            };
+        if direct {
+            Kernel::Direct
+        } else if lanes {
+            Kernel::Lanes
+        } else if self.per_image(g) {
+            Kernel::PerImage
+        } else {
+            Kernel::Batched
         }
     }
+}
+
+/// What [`ConvLayout::kernel`] picks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kernel {
+    Direct,
+    Lanes,
+    PerImage,
+    Batched,
 }
 
 /// Input pixels per image up to which [`ConvLayout::Auto`] takes the small-plane kernels. On
@@ -546,6 +562,13 @@ fn backward_per_image<T: WithDType>(
     )
 }
 
+/// `src [rows, cols]` transposed into `dst [cols, rows]` (resized to fit).
+#[cfg(target_arch = "x86_64")]
+fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut Vec<f32>) {
+    dst.resize(rows * cols, 0.0);
+    super::skinny::columns_as_rows(src, rows, cols, 0, cols, rows, dst);
+}
+
 /// The output `[B, Cout, H, W]` on the direct kernels, image by image; nothing is kept.
 #[cfg(target_arch = "x86_64")]
 fn forward_direct(x: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
@@ -593,7 +616,7 @@ fn backward_direct(
             // SAFETY (both kernels): `direct_fits` checked AVX2, FMA and the sizes.
             if let Some((dwt, accumulate)) = dwt {
                 win.pad(&x[b * img_in..][..img_in], pad);
-                direct::transpose(gb, g.cout, g.pix(), dyt);
+                transpose(gb, g.cout, g.pix(), dyt);
                 unsafe { direct::weight_grad(&win, pad, dyt, g.cout, dwt, accumulate) };
             }
             if let Some(dxb) = dxb {
@@ -604,7 +627,7 @@ fn backward_direct(
     );
     let dw = dwt.map(|t| {
         let mut dw = Vec::new();
-        direct::transpose(&t, g.rows(), g.cout, &mut dw);
+        transpose(&t, g.rows(), g.cout, &mut dw);
         dw
     });
     (dw, dx)
@@ -806,12 +829,10 @@ impl CustomOp2 for Conv2dOp {
             (CpuStorage::F32(_), CpuStorage::F32(_)) => {
                 let (x, w) = (cpu_slice::<f32>(s1, l1, "conv2d")?, cpu_slice::<f32>(s2, l2, "conv2d")?);
                 #[cfg(target_arch = "x86_64")]
-                if self.layout.direct(&g, self.grad_input) {
-                    return Ok((CpuStorage::F32(forward_direct(x, w, &g)), shape));
-                }
-                #[cfg(target_arch = "x86_64")]
-                if self.layout.lanes(&g, self.grad_input) {
-                    return Ok((CpuStorage::F32(forward_lanes(x, w, &g)), shape));
+                match self.layout.kernel(&g, true, self.grad_input) {
+                    Kernel::Direct => return Ok((CpuStorage::F32(forward_direct(x, w, &g)), shape)),
+                    Kernel::Lanes => return Ok((CpuStorage::F32(forward_lanes(x, w, &g)), shape)),
+                    Kernel::PerImage | Kernel::Batched => {}
                 }
                 let (y, col) = if self.layout.per_image(&g) { forward_per_image(x, w, &g) } else { forward(x, w, &g) };
                 *self.col.lock().unwrap_or_else(|e| e.into_inner()) = col.map(CpuStorage::F32);
@@ -833,15 +854,13 @@ impl CustomOp2 for Conv2dOp {
 
     fn bwd(&self, x: &Tensor, w: &Tensor, _res: &Tensor, grad: &Tensor) -> Result<(Option<Tensor>, Option<Tensor>)> {
         match x.dtype() {
-            #[cfg(target_arch = "x86_64")]
-            DType::F32 if self.layout.direct(&self.geom(x, w)?, self.grad_input) => {
-                self.bwd_f32(x, w, grad, backward_direct)
-            }
-            #[cfg(target_arch = "x86_64")]
-            DType::F32 if self.layout.lanes(&self.geom(x, w)?, self.grad_input) => {
-                self.bwd_f32(x, w, grad, backward_lanes)
-            }
-            DType::F32 => self.bwd_t::<f32>(x, w, grad),
+            DType::F32 => match self.layout.kernel(&self.geom(x, w)?, true, self.grad_input) {
+                #[cfg(target_arch = "x86_64")]
+                Kernel::Direct => self.bwd_f32(x, w, grad, backward_direct),
+                #[cfg(target_arch = "x86_64")]
+                Kernel::Lanes => self.bwd_f32(x, w, grad, backward_lanes),
+                _ => self.bwd_t::<f32>(x, w, grad),
+            },
             DType::F64 => self.bwd_t::<f64>(x, w, grad),
             d => Err(Error::Msg(format!("conv2d backward: unsupported dtype {d:?}"))),
         }
@@ -869,15 +888,11 @@ pub fn kernel_for(
     grad_input: bool,
 ) -> Result<&'static str> {
     let g = Geom::new(x_dims, w_dims, stride, padding)?;
-    let f32 = dtype == DType::F32;
-    Ok(if f32 && layout.direct(&g, grad_input) {
-        "direct"
-    } else if f32 && layout.lanes(&g, grad_input) {
-        "lanes"
-    } else if layout.per_image(&g) {
-        "per_image"
-    } else {
-        "batched"
+    Ok(match layout.kernel(&g, dtype == DType::F32, grad_input) {
+        Kernel::Direct => "direct",
+        Kernel::Lanes => "lanes",
+        Kernel::PerImage => "per_image",
+        Kernel::Batched => "batched",
     })
 }
 

@@ -345,19 +345,15 @@ pub(crate) unsafe fn weight_grad(
     }
 }
 
-/// `src [rows, cols]` transposed into `dst [cols, rows]` (resized to fit).
-pub(crate) fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut Vec<f32>) {
-    dst.resize(rows * cols, 0.0);
-    for (r, row) in src.chunks_exact(cols).enumerate() {
-        for (c, &v) in row.iter().enumerate() {
-            dst[c * rows + r] = v;
-        }
-    }
-}
-
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    /// `src [rows, cols]` transposed into `[cols, rows]`.
+    fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut Vec<f32>) {
+        dst.resize(rows * cols, 0.0);
+        crate::ops::skinny::columns_as_rows(src, rows, cols, 0, cols, rows, dst);
+    }
 
     /// A plain correlation in f64: `y [c_out, ho·wo]`.
     fn reference(x: &[f32], w: &[f32], win: &Window, c_out: usize) -> Vec<f64> {

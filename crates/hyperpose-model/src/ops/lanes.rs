@@ -40,6 +40,8 @@ const R: usize = 6;
 pub(crate) struct Pairs {
     start: Vec<usize>,
     list: Vec<(u32, u32)>,
+    /// The kernel's taps, `K²`.
+    kk: usize,
 }
 
 /// The sizes of a convolution: input `h × w`, output `ho × wo`, kernel `k`, stride, padding.
@@ -85,7 +87,7 @@ impl Plane {
 }
 
 impl Pairs {
-    fn bucket(n: usize, items: impl Iterator<Item = (usize, usize, usize)> + Clone) -> Pairs {
+    fn bucket(n: usize, kk: usize, items: impl Iterator<Item = (usize, usize, usize)> + Clone) -> Pairs {
         let mut start = vec![0usize; n + 1];
         for (q, _, _) in items.clone() {
             start[q + 1] += 1;
@@ -99,25 +101,22 @@ impl Pairs {
             list[fill[q]] = (t as u32, p as u32);
             fill[q] += 1;
         }
-        Pairs { start, list }
+        Pairs { start, list, kk }
     }
 
     /// For each output position, its `(tap, input position)` pairs (the forward pass).
     pub(crate) fn forward(pl: &Plane) -> Pairs {
-        let t = pl.triples();
-        Pairs::bucket(pl.ho * pl.wo, t.iter().map(|&(o, k, i)| (o, k, i)))
+        Pairs::bucket(pl.ho * pl.wo, pl.k * pl.k, pl.triples().iter().copied())
     }
 
     /// For each input position, its `(tap, output position)` pairs (the input gradient).
     pub(crate) fn adjoint(pl: &Plane) -> Pairs {
-        let t = pl.triples();
-        Pairs::bucket(pl.h * pl.w, t.iter().map(|&(o, k, i)| (i, k, o)))
+        Pairs::bucket(pl.h * pl.w, pl.k * pl.k, pl.triples().iter().map(|&(o, k, i)| (i, k, o)))
     }
 
     /// For each tap, its `(output position, input position)` pairs (the weight gradient).
     pub(crate) fn by_tap(pl: &Plane) -> Pairs {
-        let t = pl.triples();
-        Pairs::bucket(pl.k * pl.k, t.iter().map(|&(o, k, i)| (k, o, i)))
+        Pairs::bucket(pl.k * pl.k, pl.k * pl.k, pl.triples().iter().map(|&(o, k, i)| (k, o, i)))
     }
 
     fn of(&self, q: usize) -> &[(u32, u32)] {
@@ -265,7 +264,7 @@ unsafe fn positions_channels(
     dst: SendPtr<f32>,
 ) {
     let (so, si) = strides;
-    let kk = pairs.list.iter().map(|&(t, _)| t as usize + 1).max().unwrap_or(0);
+    let kk = pairs.kk;
     let rows = (n_out - r0).min(R);
     // The task's weights in the order the tiles read them, `[n_in, kk, R]`: six broadcasts
     // from one 24-byte run instead of six rows up to 9 KB apart, re-read at every position.

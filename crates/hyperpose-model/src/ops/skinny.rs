@@ -292,8 +292,9 @@ pub(crate) unsafe fn input_grad(
 }
 
 /// Columns `j0..j0 + rows` of `src` (`[nb×n]`) as the rows of `dst` (`[rows×nbp]`, row `r`
-/// holding `src[·, j0 + r]`), the layout [`outer_rows`] and [`input_grad`] read `dy` in;
-/// lanes `nb..nbp` are not written (zero in a zeroed buffer).
+/// holding `src[·, j0 + r]`), the layout [`outer_rows`] and [`input_grad`] read `dy` in (and,
+/// with all columns and `nbp = nb`, a plain transpose); lanes `nb..nbp` are not written (zero
+/// in a zeroed buffer).
 #[allow(clippy::too_many_arguments)]
 pub(crate) fn columns_as_rows(src: &[f32], nb: usize, n: usize, j0: usize, rows: usize, nbp: usize, dst: &mut [f32]) {
     for r in 0..rows {
