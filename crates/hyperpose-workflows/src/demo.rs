@@ -90,7 +90,8 @@ pub const TUNED_CONFIG_PATH: &str = "configs/symsol1-lite-cpu.toml";
 
 /// What a 30-minute `bench quality` run of the tuned recipe reaches (level-4 average log
 /// likelihood on the benchmark's 50 test renders per shape, seeds 0, 1 and 2, on a 2-core
-/// AVX2 host: docs/results/exp-w16-lr5e-4-test-l4-30min-s{1,2}.json and -s0-run3.json, docs/results.md).
+/// AVX2 host: docs/results/exp-w16-lr5e-4-test-l4-30min-s{1,2}.json and -s0-run3.json,
+/// docs/results.md).
 const TUNED_30_MIN: &str = "4.90, 5.28 and 5.25 on seeds 0, 1 and 2 (2 cores with AVX2)";
 
 /// The demo's training configuration: the tuned recipe or `path`, for SYMSOL I rendered on
