@@ -32,6 +32,7 @@
 //! ```
 
 mod arrays;
+mod mesh;
 mod metrics;
 mod model;
 mod rotations;
@@ -43,6 +44,7 @@ pub fn register(m: &Bound<'_, PyModule>) -> PyResult<()> {
     m.add("__version__", env!("CARGO_PKG_VERSION"))?;
     rotations::register(m)?;
     metrics::register(m)?;
+    mesh::register(m)?;
     model::register(m)?;
     Ok(())
 }

@@ -170,5 +170,28 @@ pub fn stats(dataset: Dataset, path: &Path, classes: &str, min_visib: f64) -> Re
     if report.values().all(|v| v.is_null()) {
         anyhow::bail!("{}: neither split could be read", path.display());
     }
+    if dataset == Dataset::Folder {
+        if let Some(symmetry) = folder_symmetries(path)? {
+            report.insert("symmetry".into(), symmetry);
+        }
+    }
     Ok(serde_json::Value::Object(report))
+}
+
+/// Each object's symmetry in one line, from `objects.json`: the description `render --mesh`
+/// wrote (`D6, 12 rotations (found)`), else the group's size; `None` without the file.
+fn folder_symmetries(path: &Path) -> Result<Option<serde_json::Value>> {
+    let Some(groups) = hyperpose_data::folder::read_objects(path)? else { return Ok(None) };
+    let file = path.join(hyperpose_data::folder::OBJECTS);
+    let raw: serde_json::Value = serde_json::from_str(&std::fs::read_to_string(&file)?)?;
+    let mut out = serde_json::Map::new();
+    for (name, group) in groups {
+        let described = raw.get(&name).and_then(|e| e.get("description")).and_then(|d| d.as_str()).map(String::from);
+        let line = described.unwrap_or_else(|| match group.len() {
+            1 => "none".into(),
+            n => format!("{n} rotations"),
+        });
+        out.insert(name, line.into());
+    }
+    Ok(Some(out.into()))
 }

@@ -50,6 +50,7 @@ pub mod data;
 pub mod demo;
 pub mod eval;
 pub mod grid;
+pub mod mesh;
 pub mod plot;
 pub mod predict;
 pub mod quality;

@@ -44,7 +44,7 @@ enum Command {
     Train(Box<cmd::train::Args>),
     /// Time a training step or a grid density (one JSON line).
     Bench(cmd::bench::Args),
-    /// Render synthetic SYMSOL solids as a TFDS symmetric_solids folder or a folder dataset.
+    /// Render SYMSOL solids (TFDS or folder layout) or your own meshes (--mesh, --bop) as a dataset.
     Render(cmd::render::Args),
     /// List or count the examples of a dataset (SYMSOL, Pascal3D+, a folder of your own, BOP).
     Data(cmd::data::Args),

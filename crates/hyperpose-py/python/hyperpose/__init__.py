@@ -44,6 +44,7 @@ from ._hyperpose import (
     random_rotations,
     spread_deg,
     symmetry_group,
+    symmetry_of_mesh,
 )
 
 __all__ = [
@@ -69,4 +70,5 @@ __all__ = [
     "random_rotations",
     "spread_deg",
     "symmetry_group",
+    "symmetry_of_mesh",
 ]

@@ -61,6 +61,11 @@ def random_rotations(n: int, seed: int = ..., dtype: DType = ...) -> FloatArray:
 def symmetry_group(name: str, steps: int = ...) -> npt.NDArray[np.float64]:
     """A SYMSOL solid's symmetry rotations [K, 3, 3] (tet, cube, icosa, cone, cyl, tetX, cylO, sphereX)."""
 
+def symmetry_of_mesh(
+    vertices: ArrayLike, faces: ArrayLike, colors: Union[ArrayLike, None] = ..., tolerance: float = ...
+) -> npt.NDArray[np.float64]:
+    """A mesh's proper rotation symmetries [K, 3, 3] about its area centroid, identity first (`render --symmetry auto`)."""
+
 def embed(
     rotations: ArrayLike,
     kind: Literal["positional", "gaussian", "wigner", "identity"] = ...,
