@@ -251,3 +251,15 @@ pub fn subdivided(mesh: &Mesh, levels: u32) -> Mesh {
     }
     out
 }
+
+/// A sphere of radius 1: the icosahedron subdivided `levels` times, its vertices pushed out to
+/// the sphere (within 0.2 % of the radius at 3 levels): every rotation at the symmetry
+/// tolerance.
+pub fn sphere(levels: u32) -> Mesh {
+    let mut mesh = subdivided(&icosahedron(), levels);
+    for p in &mut mesh.positions {
+        let n = (p[0] * p[0] + p[1] * p[1] + p[2] * p[2]).sqrt();
+        *p = p.map(|v| v / n);
+    }
+    mesh
+}

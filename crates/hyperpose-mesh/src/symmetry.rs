@@ -146,7 +146,8 @@ impl MeshSymmetry {
         match self.kind {
             SymmetryKind::None => "none".into(),
             SymmetryKind::Revolution { flip } => {
-                let a = self.axis.unwrap_or([0.0, 0.0, 1.0]);
+                // No "-0.00" for a component that rounds to zero.
+                let a = self.axis.unwrap_or([0.0, 0.0, 1.0]).map(|v| if v.abs() < 0.005 { 0.0 } else { v });
                 format!(
                     "continuous about [{:.2}, {:.2}, {:.2}] {} the flip",
                     a[0],

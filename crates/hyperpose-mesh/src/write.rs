@@ -123,7 +123,9 @@ mod tests {
                 }
                 let back = crate::read_mesh(&path).unwrap();
                 assert_eq!(back.triangles.len(), mesh.triangles.len(), "{name}.{ext}");
-                assert!((back.area() - mesh.area()).abs() < 1e-9 * mesh.area(), "{name}.{ext}");
+                // tobj reads f32 coordinates; the PLY keeps doubles.
+                let tol = if ext == "obj" { 1e-5 } else { 1e-12 };
+                assert!((back.area() - mesh.area()).abs() < tol * mesh.area(), "{name}.{ext}");
                 let red = (0..back.triangles.len()).filter(|&t| back.color_at(t, [1.0 / 3.0; 3])[1] < 0.5).count();
                 let expected = (0..mesh.triangles.len()).filter(|&t| mesh.color_at(t, [1.0 / 3.0; 3])[1] < 0.5).count();
                 assert_eq!(red, expected, "{name}.{ext}: the red triangles");

@@ -98,6 +98,14 @@ fn cone_and_cylinder_are_continuous() {
 }
 
 #[test]
+fn a_sphere_has_every_rotation() {
+    let (m, _) = scrambled(&primitives::sphere(3), 4);
+    let found = find_symmetry(&m, &SymmetryOptions::default()).unwrap();
+    assert_eq!(found.kind, SymmetryKind::Sphere, "{}", found.describe());
+    assert_eq!(found.elements.len(), 576);
+}
+
+#[test]
 fn a_cylinder_as_tall_as_wide_is_found_though_its_moments_are_equal() {
     // Surface moments of a closed cylinder of radius 1 are isotropic near height 1.8.
     let (m, q) = scrambled(&primitives::cylinder(96, 1.8), 7);
