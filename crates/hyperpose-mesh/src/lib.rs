@@ -67,6 +67,17 @@ impl MeshError {
     }
 }
 
+/// Runs a parser that may panic on malformed input (ply-rs-bw, tobj) with the panic caught
+/// and the default hook's message silenced, so that a bad file is one line of error, not a
+/// panic report. The hook is process-wide: readers run before any parallel work.
+pub(crate) fn quietly<T>(f: impl FnOnce() -> T) -> std::thread::Result<T> {
+    let hook = std::panic::take_hook();
+    std::panic::set_hook(Box::new(|_| {}));
+    let out = std::panic::catch_unwind(std::panic::AssertUnwindSafe(f));
+    std::panic::set_hook(hook);
+    out
+}
+
 /// Reads a mesh by its extension (`.ply` or `.obj`, any case) and checks it
 /// ([`Mesh::validate`]); the error names the file.
 pub fn read_mesh(path: &Path) -> Result<Mesh, MeshError> {

@@ -17,7 +17,6 @@
 use std::cell::RefCell;
 use std::collections::HashMap;
 use std::io::Cursor;
-use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::{Path, PathBuf};
 use std::sync::Arc;
 
@@ -37,7 +36,7 @@ pub fn read_obj(path: &Path) -> Result<Mesh, MeshError> {
     let text = String::from_utf8_lossy(&bytes);
     // tobj overflows on a relative index before the first texture coordinate or normal (a panic
     // in debug builds): that must be an error naming the face, not a crash.
-    catch_unwind(AssertUnwindSafe(|| parse(path, &text))).unwrap_or_else(|_| {
+    crate::quietly(|| parse(path, &text)).unwrap_or_else(|_| {
         let detail = out_of_bounds(&text)
             .unwrap_or_else(|| "the OBJ parser failed on this file (it panicked); the file is probably corrupt".into());
         Err(MeshError::format(path, detail))

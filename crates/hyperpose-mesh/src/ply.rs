@@ -23,7 +23,6 @@
 
 use std::collections::HashMap;
 use std::io::{Cursor, ErrorKind};
-use std::panic::{catch_unwind, AssertUnwindSafe};
 use std::path::Path;
 use std::sync::Arc;
 
@@ -40,7 +39,7 @@ use crate::{Material, Mesh, MeshError};
 pub fn read_ply(path: &Path) -> Result<Mesh, MeshError> {
     let bytes = std::fs::read(path).map_err(|e| MeshError::io(path, &e))?;
     // ply-rs-bw is careful, but a corrupt file must never take the program down with it.
-    catch_unwind(AssertUnwindSafe(|| parse(path, &bytes))).unwrap_or_else(|_| {
+    crate::quietly(|| parse(path, &bytes)).unwrap_or_else(|_| {
         Err(MeshError::format(path, "the PLY parser failed on this file (it panicked); the file is probably corrupt"))
     })
 }

@@ -263,3 +263,22 @@ pub fn sphere(levels: u32) -> Mesh {
     }
     mesh
 }
+
+/// A gear: a prism (height 0.4) over a star of `teeth` points at radius 1 and `teeth` notches at
+/// radius 0.85; D_teeth.
+pub fn gear(teeth: usize) -> Mesh {
+    let n = 2 * teeth;
+    let mut positions = Vec::new();
+    for z in [-0.2, 0.2] {
+        for k in 0..n {
+            let t = 2.0 * PI * k as f64 / n as f64;
+            let r = if k % 2 == 0 { 1.0 } else { 0.85 };
+            positions.push([r * t.cos(), r * t.sin(), z]);
+        }
+    }
+    let mut triangles = Vec::new();
+    strip(&mut triangles, 0, n as u32, n);
+    fan(&mut positions, &mut triangles, 0, n, -0.2);
+    fan(&mut positions, &mut triangles, n as u32, n, 0.2);
+    Mesh { positions, triangles, ..Mesh::default() }
+}

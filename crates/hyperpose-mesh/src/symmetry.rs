@@ -289,6 +289,17 @@ impl<'a> Search<'a> {
         misses.into_inner()
     }
 
+    /// How many coarse samples have no counterpart within the tolerance under `r`.
+    fn coarse_unmatched(&self, r: &Matrix3<f64>) -> usize {
+        let pts = &self.coarse.points;
+        (0..pts.len())
+            .filter(|&i| {
+                let color = self.coarse.colors.as_ref().map(|c| c[i]);
+                !self.coarse.has_within(&(r * pts[i]), self.tol, color, self.options.color_tolerance)
+            })
+            .count()
+    }
+
     fn budget(&self) -> usize {
         (self.options.max_unmatched * self.samples.points.len() as f64).floor() as usize
     }
@@ -430,12 +441,14 @@ impl<'a> Search<'a> {
         let snapped: Vec<Matrix3<f64>> = standard.iter().map(|s| frame * s.matrix() * frame.transpose()).collect();
         if kind != SymmetryKind::None && !snapped.iter().all(|s| self.is_symmetry(s)) {
             // The exact group in the found frame does not fit (a frame off by more than the
-            // tolerance): keep the rotations as accepted.
+            // tolerance): keep the accepted rotations that verify, named from what they are.
+            let kept: Vec<Matrix3<f64>> = group.iter().filter(|g| self.is_symmetry(g)).copied().collect();
+            let (kind, frame, axis) = identify(&kept);
             return MeshSymmetry {
                 kind,
                 axis: axis.map(|a| canonical_sign(&a).into()),
-                frame: Rotation3::from_matrix_unchecked(frame),
-                elements: group.iter().map(so3_grid::project_to_so3).collect(),
+                frame: so3_grid::project_to_so3(&frame),
+                elements: kept.iter().map(so3_grid::project_to_so3).collect(),
                 center: self.center.into(),
                 diameter: 2.0 * self.radius,
             };
@@ -459,10 +472,12 @@ impl<'a> Search<'a> {
         }
     }
 
-    /// Whether turns about `a` by angles that no finite order below `max_order` has are all
-    /// symmetries.
+    /// Whether turns about `a` by angles that no finite order up to `max_order` has are all
+    /// symmetries: `π/max_order` lies half a step off every `C_n` with `n ≤ max_order`, and the
+    /// other angles rule out the orders that come close to it.
     fn is_continuous_about(&self, a: &Vector3<f64>) -> bool {
-        [1.0, 2.0 * PI / 3.7, 0.37, 2.9].iter().all(|&angle| self.is_symmetry(&turn(a, angle)))
+        let fine = PI / f64::from(self.options.max_order.max(2));
+        [fine, 1.0, 2.0 * PI / 3.7, 0.37, 2.9].iter().all(|&angle| self.is_symmetry(&turn(a, angle)))
     }
 
     /// Whether a few random rotations are all symmetries.
@@ -471,11 +486,18 @@ impl<'a> Search<'a> {
         (0..6).all(|_| self.is_symmetry(&so3_grid::uniform_rotation(&mut rng).into_inner()))
     }
 
-    /// The largest `n ≤ max_order` whose turn `2π/n` about `a` is a symmetry (1 if none).
+    /// The largest `n ≤ max_order` whose turns `2πj/n` about `a` are symmetries (1 if none).
+    /// One turn `2π/n` is not enough: for a true order `N ≳ 20` the turn `2π/(N+1)` lies within
+    /// the tolerance of `2π/N`, but the turns by about a quarter, a third and a half of the
+    /// circle then drift by a whole step.
     fn cyclic_order_about(&self, a: &Vector3<f64>) -> u32 {
         (2..=self.options.max_order.max(1))
             .rev()
-            .find(|&n| self.is_symmetry(&turn(a, 2.0 * PI / f64::from(n))))
+            .find(|&n| {
+                let mut js = vec![1, n.div_ceil(4), n.div_ceil(3), n / 2];
+                js.dedup();
+                js.iter().all(|&j| self.is_symmetry(&turn(a, 2.0 * PI * f64::from(j) / f64::from(n))))
+            })
             .unwrap_or(1)
     }
 
@@ -487,7 +509,7 @@ impl<'a> Search<'a> {
         let v = a.cross(&u);
         let pts = &self.samples.points;
         let colors = self.samples.colors.as_ref();
-        let mut candidates: Vec<(f64, Matrix3<f64>)> = Vec::new();
+        let mut candidates: Vec<(f64, f64)> = Vec::new();
         for k in [m, 2 * m, 3 * m] {
             let kf = f64::from(k);
             // (weight, odd along a) for each sample.
@@ -528,13 +550,25 @@ impl<'a> Search<'a> {
                     if self.is_symmetry(&r) {
                         return vec![self.polish(&r)];
                     }
-                    candidates.push((strength, r));
+                    candidates.push((strength, phi));
                 }
             }
         }
         // None fits as estimated (sampling noise in a weak coefficient): refine the strongest.
+        // A phase from a weak or high-order coefficient is off by up to a degree: scan ±1.5°
+        // about the strongest estimates on the coarse samples, then verify the best.
         candidates.sort_by(|a, b| b.0.total_cmp(&a.0));
-        candidates.iter().take(3).filter_map(|(_, r)| self.accept(r)).take(1).collect()
+        let flip = |phi: f64| turn(&(u * phi.cos() + v * phi.sin()), PI);
+        for &(_, phi) in candidates.iter().take(4) {
+            let best = (-30..=30)
+                .map(|d| phi + f64::from(d) * 0.05f64.to_radians())
+                .min_by_key(|&p| self.coarse_unmatched(&flip(p)))
+                .unwrap_or(phi);
+            if let Some(r) = self.accept(&flip(best)) {
+                return vec![r];
+            }
+        }
+        Vec::new()
     }
 
     /// Rotations that are symmetries, found from a level-3 Hopf grid: each grid rotation scored
@@ -710,7 +744,7 @@ fn identify(group: &[Matrix3<f64>]) -> (SymmetryKind, Matrix3<f64>, Option<Vecto
     }
     // Axis and order of each non-identity element.
     let elements: Vec<(Vector3<f64>, u32)> =
-        group[1..].iter().map(|m| (rotation_axis(m), order_of(rotation_angle(m)))).collect();
+        group[1..].iter().map(|m| (rotation_axis(m), order_of(rotation_angle(m), n))).collect();
     // Axes of rotations accepted within the tolerance are a few degrees off; distinct axes of one
     // order in T, O and I are 36° or more apart.
     let parallel = |a: &Vector3<f64>, b: &Vector3<f64>| a.dot(b).abs() > (6f64.to_radians()).cos();
@@ -788,18 +822,19 @@ fn identify(group: &[Matrix3<f64>]) -> (SymmetryKind, Matrix3<f64>, Option<Vecto
     (SymmetryKind::Cyclic(on_main as u32), frame_from(&main, &perpendicular(&main)), Some(main))
 }
 
-/// The order of a turn by `angle`: the smallest `k` with `angle` within 5° of some `2πj/k`
-/// (rounding `2π/angle` would call a 144° turn that is 4° off a half-turn).
-fn order_of(angle: f64) -> u32 {
-    let tol = 5f64.to_radians();
-    for k in 2..=480u32 {
+/// The order of a turn by `angle` in a group of `n` rotations: the smallest divisor `k` of `n`
+/// (Lagrange) with `angle` within 1.5° of some `2πj/k`. Rounding `2π/angle` would misname a
+/// turn a little off, and any `k` up to `n` would let 105° of a C24 pass for 2/7 of a turn.
+fn order_of(angle: f64, n: usize) -> u32 {
+    let tol = 1.5f64.to_radians();
+    for k in (2..=n as u32).filter(|k| n as u32 % k == 0) {
         let step = 2.0 * PI / f64::from(k);
         let j = (angle / step).round();
         if j >= 1.0 && (angle - j * step).abs() < tol.min(step / 3.0) && gcd(j as u32, k) == 1 {
             return k;
         }
     }
-    2
+    n.max(2) as u32
 }
 
 fn gcd(a: u32, b: u32) -> u32 {

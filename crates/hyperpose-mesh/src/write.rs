@@ -92,17 +92,7 @@ pub fn write_obj(mesh: &Mesh, path: &Path) -> Result<(), MeshError> {
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), MeshError> {
-    let tmp = path.with_file_name(format!(
-        ".{}.tmp{}",
-        path.file_name().map(|n| n.to_string_lossy().into_owned()).unwrap_or_default(),
-        std::process::id()
-    ));
-    let result = std::fs::write(&tmp, bytes).and_then(|()| std::fs::rename(&tmp, path));
-    if let Err(e) = result {
-        let _ = std::fs::remove_file(&tmp);
-        return Err(MeshError::io(path, &e));
-    }
-    Ok(())
+    hyperpose_io::write_atomic(path, bytes).map_err(|e| MeshError::io(path, &e))
 }
 
 #[cfg(test)]

@@ -31,8 +31,9 @@ fn scrambled(mesh: &Mesh, seed: u64) -> (Mesh, Matrix3<f64>) {
         t.rotate_left(rng.random_range(0..3));
     }
     let triangle_materials = moved.triangle_materials.as_ref().map(|m| tris.iter().map(|(k, _)| m[*k]).collect());
+    let colors = moved.colors.as_ref().map(|c| order.iter().map(|&i| c[i]).collect());
     let triangles = tris.iter().map(|(_, t)| *t).collect();
-    (Mesh { positions, triangles, triangle_materials, normals: None, colors: None, uvs: None, ..moved }, q)
+    (Mesh { positions, triangles, triangle_materials, normals: None, colors, uvs: None, ..moved }, q)
 }
 
 /// Every expected element (in the mesh's own frame, conjugated into the scrambled frame by `q`)
@@ -95,6 +96,23 @@ fn cone_and_cylinder_are_continuous() {
             assert!(found.describe().starts_with("continuous about ["), "{}", found.describe());
         }
     }
+}
+
+#[test]
+fn gears_of_many_teeth_have_their_order() {
+    for teeth in [24u32, 32] {
+        let d = standard_elements(SymmetryKind::Dihedral(teeth), 0);
+        check(&format!("gear {teeth}"), &primitives::gear(teeth as usize), SymmetryKind::Dihedral(teeth), &d, 0..1);
+    }
+}
+
+#[test]
+fn vertex_colours_break_symmetries_in_any_frame() {
+    // The cube with its +z corners red: the colours interpolate over the sides; C4 about z.
+    let mut cube = primitives::cube();
+    cube.colors =
+        Some(cube.positions.iter().map(|p| if p[2] > 0.0 { [0.9, 0.1, 0.1] } else { [0.9, 0.9, 0.9] }).collect());
+    check("cube, red top corners", &cube, SymmetryKind::Cyclic(4), &turns_about_z(4), 0..2);
 }
 
 #[test]

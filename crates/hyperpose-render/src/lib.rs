@@ -44,9 +44,6 @@ pub enum RenderError {
     Mesh(String),
 }
 
-/// The smallest and largest image sides the renderer accepts.
-pub const SIZES: std::ops::RangeInclusive<u32> = 8..=1024;
-
 /// What every image of a renderer shares; per-image variation is a [`View`].
 #[derive(Debug, Clone, PartialEq)]
 pub struct RenderOptions {
@@ -163,8 +160,9 @@ impl Randomization {
         let offset = [uniform(self.offset), uniform(self.offset)];
         let intensity = 1.0 + uniform(self.intensity);
         let light_turn = if self.light_deg > 0.0 {
-            // A uniformly random axis, an angle up to the limit.
-            let axis = Vector3::new(rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5, rng.random::<f64>() - 0.5);
+            // A uniformly random axis (a normalised Gaussian vector), an angle up to the limit.
+            let normal = Normal::new(0.0, 1.0).expect("unit normal");
+            let axis = Vector3::new(normal.sample(rng), normal.sample(rng), normal.sample(rng));
             let angle = rng.random_range(0.0..=self.light_deg.to_radians());
             Unit::try_new(axis, 1e-9).map_or(Rotation3::identity(), |a| Rotation3::from_axis_angle(&a, angle))
         } else {

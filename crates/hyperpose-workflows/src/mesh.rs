@@ -107,6 +107,10 @@ pub struct MeshRenderSummary {
     pub seconds: f64,
 }
 
+/// Test image `i` of an object is example `TEST_OFFSET + i` of its generator, training image `i`
+/// example `i`.
+pub const TEST_OFFSET: u64 = 1_000_000;
+
 /// The image sides `render --mesh` accepts.
 pub const MESH_SIZES: std::ops::RangeInclusive<u32> = 32..=256;
 
@@ -118,6 +122,10 @@ pub fn render_meshes(req: &MeshRenderRequest) -> Result<MeshRenderSummary> {
     }
     if req.train + req.test == 0 {
         bail!("--train and --test are both 0: nothing to render");
+    }
+    // Test image i draws from index TEST_OFFSET + i: more training images would repeat them.
+    if req.train as u64 > TEST_OFFSET || req.test as u64 > TEST_OFFSET {
+        bail!("--train {} / --test {}: at most {TEST_OFFSET} images per object and split", req.train, req.test);
     }
     req.randomization.validate()?;
     if req.out.exists() {
@@ -179,7 +187,7 @@ pub fn render_meshes(req: &MeshRenderRequest) -> Result<MeshRenderSummary> {
     let bar = hyperpose_io::progress_bar(Some(total as usize), "images", !req.progress);
     let done = AtomicU64::new(0);
     let mut jsonl = String::new();
-    for (split, count, offset) in [("test", req.test, 1_000_000u64), ("train", req.train, 0)] {
+    for (split, count, offset) in [("test", req.test, TEST_OFFSET), ("train", req.train, 0)] {
         if count == 0 {
             continue;
         }
@@ -250,11 +258,20 @@ pub fn render_meshes(req: &MeshRenderRequest) -> Result<MeshRenderSummary> {
     Ok(MeshRenderSummary { dir: req.out.clone(), objects, images: done.into_inner(), seconds })
 }
 
-/// `--symmetry` before any mesh is read.
+/// `--symmetry` before any mesh is read: a value in `objects.json`'s forms, with where it came
+/// from for error messages.
 enum Given {
     Auto,
-    All(Value),
-    PerObject(Map<String, Value>),
+    All(Value, PathBuf),
+    PerObject(Map<String, Value>, PathBuf),
+}
+
+/// An `objects.json` entry's symmetry: the value itself, or its `"symmetry"` field.
+fn unwrap_symmetry(v: Value) -> Value {
+    match v {
+        Value::Object(mut m) if m.contains_key("symmetry") => m.remove("symmetry").unwrap_or(Value::Null),
+        other => other,
+    }
 }
 
 fn given_symmetry(spec: &str) -> Result<Given> {
@@ -262,24 +279,26 @@ fn given_symmetry(spec: &str) -> Result<Given> {
         return Ok(Given::Auto);
     }
     if spec.ends_with(".json") {
-        let text = fs::read_to_string(spec).map_err(|e| anyhow!("--symmetry {spec}: {e}"))?;
+        let path = PathBuf::from(spec);
+        let text = fs::read_to_string(&path).map_err(|e| anyhow!("--symmetry {spec}: {e}"))?;
         let value: Value =
             serde_json::from_str(&text).map_err(|e| anyhow!("--symmetry {spec}: not valid JSON: {e}"))?;
+        let value = unwrap_symmetry(value);
         return Ok(match value {
             Value::Object(m)
                 if !m.contains_key("rotations")
                     && !m.contains_key("symmetries_discrete")
                     && !m.contains_key("symmetries_continuous") =>
             {
-                Given::PerObject(m)
+                Given::PerObject(m, path)
             }
-            v => Given::All(v),
+            v => Given::All(v, path),
         });
     }
     if named_symmetry(spec).is_none() {
         bail!("--symmetry {spec}: expected auto, a JSON file or one of {SYMMETRY_NAMES}");
     }
-    Ok(Given::All(Value::String(spec.into())))
+    Ok(Given::All(Value::String(spec.into()), PathBuf::from("--symmetry")))
 }
 
 /// The object's group: the given or declared one (checked against the search), or the found one.
@@ -291,23 +310,26 @@ fn settle_symmetry(
     given: &Given,
     options: &SymmetryOptions,
 ) -> Result<RenderedObject> {
-    let spec = match given {
-        Given::Auto => declared.cloned(),
-        Given::All(v) => Some(v.clone()),
-        Given::PerObject(m) => Some(
-            m.get(name)
-                .cloned()
-                .ok_or_else(|| anyhow!("--symmetry file does not list object '{name}' ({})", path.display()))?,
-        ),
-    };
+    let (spec, source_file) =
+        match given {
+            Given::Auto => (declared.cloned(), path.to_path_buf()),
+            Given::All(v, file) => (Some(v.clone()), file.clone()),
+            Given::PerObject(m, file) => (
+                Some(unwrap_symmetry(m.get(name).cloned().ok_or_else(|| {
+                    anyhow!("{}: does not list object '{name}' ({})", file.display(), path.display())
+                })?)),
+                file.clone(),
+            ),
+        };
     let start = Instant::now();
     let found = find_symmetry(mesh, options).map_err(|e| anyhow!("{}: {e}", path.display()))?;
     let found = (found, start.elapsed().as_secs_f64());
-    let source = if declared.is_some() && matches!(given, Given::Auto) { "declared" } else { "given" };
+    let source = if matches!(given, Given::Auto) { "declared" } else { "given" };
     let (symmetry, description, disagreement) = match spec {
         None => (found.0.elements.clone(), format!("{} (found)", found.0.describe()), None),
         Some(v) => {
-            let group = parse_symmetry(&v, &Location::file(path)).map_err(|e| anyhow!("{e}"))?;
+            let group =
+                parse_symmetry(&v, &Location::file(&source_file)).map_err(|e| anyhow!("object '{name}': {e}"))?;
             let disagreement = compare(&group, &found.0, source);
             let size = match group.len() {
                 1 => "none".to_string(),

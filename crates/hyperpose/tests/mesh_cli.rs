@@ -114,6 +114,21 @@ fn meshes_render_train_and_evaluate_with_their_symmetries() {
     let from_file = dir.join("from-file");
     let o = ok(render(&[&nut], &["--symmetry", file.to_str().unwrap()], &from_file));
     assert!(String::from_utf8(o.stdout).unwrap().contains("nut: 12 rotations (given)"));
+    // objects.json's own forms: an entry with its "symmetry" field, or one symmetry for all.
+    for (k, text, n) in
+        [(0, r#"{"nut": {"symmetry": "cyclic:3", "description": "x"}}"#, 3), (1, r#"{"symmetry": "cyclic:2"}"#, 2)]
+    {
+        let file = dir.join(format!("sym{k}.json"));
+        std::fs::write(&file, text).unwrap();
+        let out = dir.join(format!("forms-{k}"));
+        ok(render(&[&nut], &["--symmetry", file.to_str().unwrap()], &out));
+        assert_eq!(json(&out.join("objects.json"))["nut"]["symmetry"]["rotations"].as_array().unwrap().len(), n);
+    }
+    let missing = dir.join("sym-missing.json");
+    std::fs::write(&missing, r#"{"bolt": "cyl"}"#).unwrap();
+    let o = render(&[&nut], &["--symmetry", missing.to_str().unwrap()], &dir.join("forms-missing"));
+    let stderr = String::from_utf8(o.stderr).unwrap();
+    assert!(stderr.contains("sym-missing.json") && stderr.contains("does not list object 'nut'"), "{stderr}");
 }
 
 #[test]
