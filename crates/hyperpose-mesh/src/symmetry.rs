@@ -405,9 +405,8 @@ impl<'a> Search<'a> {
             if self.is_sphere() {
                 return self.finish(SymmetryKind::Sphere, Matrix3::identity(), None);
             }
-            let searched = self.grid_search();
-            for r in &searched {
-                let a = rotation_axis(r);
+            let (searched, axes) = self.grid_search();
+            for a in searched.iter().map(rotation_axis).chain(axes) {
                 if axial.len() < 6 && !axial.iter().any(|t| t.dot(&a).abs() > 0.999) {
                     axial.push(a);
                 }
@@ -430,9 +429,7 @@ impl<'a> Search<'a> {
             if m > 1 {
                 found.push(turn(a, 2.0 * PI / f64::from(m)));
             }
-            if !all_close {
-                found.extend(self.flips_about(a, m.max(1)));
-            }
+            found.extend(self.flips_about(a, m.max(1)));
         }
         let group = close_group(&found);
         let (kind, frame, axis) = identify(&group);
@@ -572,8 +569,10 @@ impl<'a> Search<'a> {
     }
 
     /// Rotations that are symmetries, found from a level-3 Hopf grid: each grid rotation scored
-    /// on the coarse samples, the best distinct ones refined by ICP and verified.
-    fn grid_search(&self) -> Vec<Matrix3<f64>> {
+    /// on the coarse samples, the best distinct ones refined by ICP and verified; and the axes of
+    /// all refined ones, best first, verified or not (a small mark that the coarse score cannot
+    /// see breaks every turn about a cylinder's axis, but the axis is still the cylinder's).
+    fn grid_search(&self) -> (Vec<Matrix3<f64>>, Vec<Vector3<f64>>) {
         let grid = so3_grid::HopfGrid::new(3).expect("level 3 is a valid grid level");
         let probe: Vec<usize> =
             (0..self.coarse.points.len()).step_by((self.coarse.points.len() / 128).max(1)).collect();
@@ -605,13 +604,11 @@ impl<'a> Search<'a> {
                 }
             }
         }
-        starts
-            .par_iter()
-            .filter_map(|s| {
-                let r = self.icp(s, 40);
-                (rotation_angle(&r) > 1f64.to_radians() && self.is_symmetry(&r)).then_some(r)
-            })
-            .collect()
+        let refined: Vec<Matrix3<f64>> = starts.par_iter().map(|s| self.icp(s, 40)).collect();
+        let axes = refined.iter().filter(|r| rotation_angle(r) > 1f64.to_radians()).map(rotation_axis).collect();
+        let verified =
+            refined.into_par_iter().filter(|r| rotation_angle(r) > 1f64.to_radians() && self.is_symmetry(r)).collect();
+        (verified, axes)
     }
 }
 

@@ -116,6 +116,31 @@ fn vertex_colours_break_symmetries_in_any_frame() {
 }
 
 #[test]
+fn symsol_ii_marked_solids_lose_their_symmetry() {
+    // cylO: a red dot at the cylinder's equator keeps only the half-turn through it.
+    let mut cyl = primitives::subdivided(&primitives::cylinder(48, 2.0), 1);
+    let dot = cyl.positions.iter().position(|p| p[2].abs() < 1e-9 && p[0] > 0.999).expect("a vertex at the equator");
+    cyl.colors =
+        Some((0..cyl.positions.len()).map(|i| if i == dot { [0.9, 0.1, 0.1] } else { [0.9, 0.9, 0.9] }).collect());
+    let (m, q) = scrambled(&cyl, 5);
+    let found = find_symmetry(&m, &SymmetryOptions::default()).unwrap();
+    assert_eq!(found.kind, SymmetryKind::Cyclic(2), "cylO: {}", found.describe());
+    let through = Vector3::from(cyl.positions[dot]).normalize();
+    assert!((q * through).dot(&Vector3::from(found.axis.unwrap())).abs() > 0.999, "the half-turn's axis is the dot's");
+    // sphereX: an X of two arcs and a dot on a sphere leave no rotation.
+    let mut ball = primitives::sphere(4);
+    let marked = |p: &[f64; 3]| {
+        let x = p[2] > 0.7 && (p[0].abs() - p[1].abs()).abs() < 0.06;
+        let d = p[0] < -0.97;
+        x || d
+    };
+    ball.colors =
+        Some(ball.positions.iter().map(|p| if marked(p) { [0.75, 0.3, 0.13] } else { [0.9, 0.9, 0.9] }).collect());
+    let (m, _) = scrambled(&ball, 6);
+    assert_eq!(find_symmetry(&m, &SymmetryOptions::default()).unwrap().kind, SymmetryKind::None, "sphereX");
+}
+
+#[test]
 fn a_sphere_has_every_rotation() {
     let (m, _) = scrambled(&primitives::sphere(3), 4);
     let found = find_symmetry(&m, &SymmetryOptions::default()).unwrap();
