@@ -81,3 +81,17 @@ fn missing_dataset_is_a_clear_error() {
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(err.contains("/nonexistent/symsol") && !err.contains("panicked"), "{err}");
 }
+
+#[test]
+fn an_os_error_is_printed_once() {
+    // A folder without annotations.jsonl: the I/O error names the file and says the OS's words
+    // once (they are both in the error's message and its source).
+    let dir = std::env::temp_dir().join(format!("hyperpose-once-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).unwrap();
+    let out = hyperpose().args(["data", "list", "--dataset", "folder"]).arg(&dir).output().unwrap();
+    assert!(!out.status.success());
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(err.contains("annotations.jsonl"), "{err}");
+    assert_eq!(err.matches("No such file or directory").count(), 1, "{err}");
+    assert_eq!(err.trim().lines().count(), 1, "{err}");
+}
