@@ -221,8 +221,7 @@ struct Search<'a> {
     center: Vector3<f64>,
     radius: f64,
     moment: Matrix3<f64>,
-    samples: Samples,
-    /// Cells of the tolerance's size, for the verification.
+    /// Every sample, in cells of the tolerance's size, for the verification.
     fine: PointGrid,
     /// Coarser cells over a subset, for the search and ICP.
     coarse: PointGrid,
@@ -255,15 +254,15 @@ impl<'a> Search<'a> {
         };
         let colored = options.use_color && mesh.has_color();
         let samples = sample_surface(mesh, &center, radius, n, colored, options.seed);
-        let fine = PointGrid::new(&samples, tol);
         let stride = (samples.points.len() / 3000).max(1);
         let sub = Samples {
             points: samples.points.iter().step_by(stride).copied().collect(),
             normals: samples.normals.iter().step_by(stride).copied().collect(),
             colors: samples.colors.as_ref().map(|c| c.iter().step_by(stride).copied().collect()),
         };
-        let coarse = PointGrid::new(&sub, 0.1);
-        Search { options, center, radius, moment, samples, fine, coarse, tol }
+        let coarse = PointGrid::new(sub, 0.1);
+        let fine = PointGrid::new(samples, tol);
+        Search { options, center, radius, moment, fine, coarse, tol }
     }
 
     /// How many samples have no counterpart under `r`, counting (in parallel chunks) until
@@ -272,15 +271,15 @@ impl<'a> Search<'a> {
         use std::sync::atomic::{AtomicUsize, Ordering};
         let misses = AtomicUsize::new(0);
         let chunk = 2048;
-        (0..self.samples.points.len().div_ceil(chunk)).into_par_iter().for_each(|c| {
+        (0..self.fine.points.len().div_ceil(chunk)).into_par_iter().for_each(|c| {
             let start = c * chunk;
-            let end = (start + chunk).min(self.samples.points.len());
+            let end = (start + chunk).min(self.fine.points.len());
             for i in start..end {
                 if i % 256 == 0 && misses.load(Ordering::Relaxed) > budget {
                     return;
                 }
-                let q = r * self.samples.points[i];
-                let color = self.samples.colors.as_ref().map(|c| c[i]);
+                let q = r * self.fine.points[i];
+                let color = self.fine.colors.as_ref().map(|c| c[i]);
                 if !self.fine.has_within(&q, self.tol, color, self.options.color_tolerance) {
                     misses.fetch_add(1, Ordering::Relaxed);
                 }
@@ -301,7 +300,7 @@ impl<'a> Search<'a> {
     }
 
     fn budget(&self) -> usize {
-        (self.options.max_unmatched * self.samples.points.len() as f64).floor() as usize
+        (self.options.max_unmatched * self.fine.points.len() as f64).floor() as usize
     }
 
     fn is_symmetry(&self, r: &Matrix3<f64>) -> bool {
@@ -504,8 +503,8 @@ impl<'a> Search<'a> {
     fn flips_about(&self, a: &Vector3<f64>, m: u32) -> Vec<Matrix3<f64>> {
         let u = perpendicular(a);
         let v = a.cross(&u);
-        let pts = &self.samples.points;
-        let colors = self.samples.colors.as_ref();
+        let pts = &self.fine.points;
+        let colors = self.fine.colors.as_ref();
         let mut candidates: Vec<(f64, f64)> = Vec::new();
         for k in [m, 2 * m, 3 * m] {
             let kf = f64::from(k);
@@ -887,7 +886,7 @@ struct PointGrid {
 impl PointGrid {
     const EXTENT: f64 = 1.05;
 
-    fn new(samples: &Samples, cell: f64) -> PointGrid {
+    fn new(samples: Samples, cell: f64) -> PointGrid {
         let dims = ((2.0 * Self::EXTENT / cell).ceil() as usize).clamp(1, 160);
         let cell = 2.0 * Self::EXTENT / dims as f64;
         let mut counts = vec![0u32; dims * dims * dims + 1];
@@ -905,9 +904,9 @@ impl PointGrid {
             fill[k] += 1;
         }
         PointGrid {
-            points: samples.points.clone(),
-            normals: samples.normals.clone(),
-            colors: samples.colors.clone(),
+            points: samples.points,
+            normals: samples.normals,
+            colors: samples.colors,
             cell,
             dims,
             starts: counts,

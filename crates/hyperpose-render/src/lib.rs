@@ -365,6 +365,7 @@ impl MeshRenderer {
         let (ambient, diffuse) = (self.options.ambient * view.intensity, self.options.diffuse * view.intensity);
         let mut shade = vec![0f32; n * n * 3];
         let mut cover = vec![0u32; n * n];
+        let m = rotation.matrix();
         for y in 0..w {
             for x in 0..w {
                 let k = y * w + x;
@@ -374,7 +375,6 @@ impl MeshRenderer {
                 }
                 let t = t as usize;
                 let nrm = self.normals[t];
-                let m = rotation.matrix();
                 let mut nc = Vector3::new(
                     m[(0, 0)] * f64::from(nrm[0]) + m[(0, 1)] * f64::from(nrm[1]) + m[(0, 2)] * f64::from(nrm[2]),
                     m[(1, 0)] * f64::from(nrm[0]) + m[(1, 1)] * f64::from(nrm[1]) + m[(1, 2)] * f64::from(nrm[2]),

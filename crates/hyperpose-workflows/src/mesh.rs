@@ -89,7 +89,7 @@ pub struct RenderedObject {
     /// One line on it: `D6, 12 rotations (found)`.
     pub description: String,
     /// What the search found (also when the symmetry was given), and how long it took.
-    pub found: Option<(MeshSymmetry, f64)>,
+    pub found: (MeshSymmetry, f64),
     /// Where a declared (BOP) or given symmetry and the found one disagree, why.
     pub disagreement: Option<String>,
 }
@@ -231,10 +231,8 @@ pub fn render_meshes(req: &MeshRenderRequest) -> Result<MeshRenderSummary> {
         );
         entry.insert("description".into(), json!(o.description));
         entry.insert("mesh".into(), json!(o.mesh.display().to_string()));
-        if let Some((found, secs)) = &o.found {
-            entry.insert("found".into(), json!(found.describe()));
-            entry.insert("search_seconds".into(), json!(secs));
-        }
+        entry.insert("found".into(), json!(o.found.0.describe()));
+        entry.insert("search_seconds".into(), json!(o.found.1));
         if let Some(d) = &o.disagreement {
             entry.insert("disagreement".into(), json!(d));
         }
@@ -345,7 +343,7 @@ fn settle_symmetry(
         triangles: mesh.triangles.len(),
         symmetry,
         description,
-        found: Some(found),
+        found,
         disagreement,
     })
 }
