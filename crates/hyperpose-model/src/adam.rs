@@ -104,7 +104,7 @@ impl AdamCoeffs {
     /// from memory (`ops::outer`).
     pub(crate) fn update_slice(&self, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
         #[cfg(target_arch = "x86_64")]
-        if is_x86_feature_detected!("avx2") {
+        if crate::simd::avx2() {
             // SAFETY: AVX2 was detected just above.
             return unsafe { self.update_slice_avx2(p, m, v, g) };
         }

@@ -106,7 +106,7 @@ impl PreparedImage {
 fn epilogue(hid: &[f32], b1: &[f32], w2: &[f32], b2: f32, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        if crate::simd::avx2_fma() {
             // SAFETY: the CPU supports AVX2 and FMA, checked just above.
             return unsafe { epilogue_avx2(hid, b1, w2, b2, out) };
         }
@@ -277,7 +277,7 @@ impl PixelCtx<'_> {
     fn pixel(&self, p: usize, bufs: &mut PixelBufs, out: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         {
-            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            if crate::simd::avx2_fma() {
                 // SAFETY: the CPU supports AVX2 and FMA, checked just above.
                 return unsafe { self.pixel_avx2(p, bufs, out) };
             }
@@ -581,7 +581,7 @@ impl OrbitCtx<'_> {
     fn orbit(&self, orbit: &Orbit, bufs: &mut OrbitBufs) {
         #[cfg(target_arch = "x86_64")]
         {
-            if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+            if crate::simd::avx2_fma() {
                 // SAFETY: the CPU supports AVX2 and FMA, checked just above.
                 return unsafe { self.orbit_avx2(orbit, bufs) };
             }
@@ -699,7 +699,7 @@ fn orbit_epilogue(prods: [&[f32]; 4], bias: &[f32], w2: &[f32], b2: f32) -> RowL
     assert!(prods.iter().all(|p| p.len() == w2.len()) && bias.len() == 4 * w2.len(), "epilogue shapes");
     #[cfg(target_arch = "x86_64")]
     {
-        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        if crate::simd::avx2_fma() {
             // SAFETY: the CPU supports AVX2 and FMA (checked just above); the shapes are
             // checked by the assertion.
             return unsafe { orbit_epilogue_avx2(prods, bias, w2, b2) };

@@ -420,7 +420,7 @@ const POS_BLOCK: usize = 64;
 fn positional_chunk(freqs: &[f32], sin_first: bool, rotations: &[[f32; 9]], out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        if crate::simd::avx2_fma() {
             // SAFETY: the CPU supports AVX2 and FMA, checked just above.
             return unsafe { positional_chunk_avx2(freqs, sin_first, rotations, out) };
         }

@@ -55,6 +55,7 @@ pub mod params;
 pub mod pool;
 pub mod predict;
 pub mod resnet;
+pub mod simd;
 pub mod threads;
 pub mod train;
 

@@ -151,10 +151,7 @@ fn the_avx2_kernels_run_where_the_cpu_has_avx2() {
     // The profile's region names say which kernel ran (no other test here records one):
     // a stage-1-like 16×16 plane goes direct, a layer4-like 2×2 plane to the small-plane
     // kernels, each only on a CPU with AVX2 and FMA.
-    #[cfg(target_arch = "x86_64")]
-    let avx2 = is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma");
-    #[cfg(not(target_arch = "x86_64"))]
-    let avx2 = false;
+    let avx2 = hyperpose_model::simd::avx2_fma();
     for (dims, fast, otherwise) in [
         ([2, 8, 16, 16], "conv.bwd_direct", "conv.bwd_per_image"),
         ([16, 8, 2, 2], "conv.bwd_lanes", "conv.bwd_weight"),

@@ -72,6 +72,7 @@ impl StepSpec {
             "queries": self.queries,
             "query_mode": self.query_mode,
             "head": self.head,
+            "simd": hyperpose_model::simd::describe(),
         })
     }
 }

@@ -297,6 +297,7 @@ pub fn record_invocation(run_dir: &std::path::Path) -> anyhow::Result<()> {
         "arch": std::env::consts::ARCH,
         "subnormals_flushed": hyperpose_model::fpenv::flushing(),
         "elementwise_threads": hyperpose_model::threads::elementwise_threads(),
+        "kernels_simd": hyperpose_model::simd::describe(),
         "unix_time": unix,
     });
     match info.get_mut("invocations").and_then(|v| v.as_array_mut()) {

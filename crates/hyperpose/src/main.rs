@@ -24,7 +24,9 @@ flushing them to zero (the default, as TensorFlow does: a sharp model's gradient
 them, and kept they slow a CPU training step by up to 1.7x; docs/performance.md)\n  \
 CANDLE_NUM_THREADS=N        run candle's element-wise ops on N threads instead of the \
 calling one alone (the default: its pool's spinning workers take the cores that the matrix \
-products need, 14% of a step on 2 cores; docs/performance.md)";
+products need, 14% of a step on 2 cores; docs/performance.md)\n  \
+HYPERPOSE_KERNELS=portable  run the fused CPU kernels' portable code instead of their AVX2/AVX-512 \
+code, as an ARM machine does (the default, auto, detects the CPU; docs/platforms.md)";
 
 /// HyperPose: full probability distributions over 3D rotations from one RGB image.
 #[derive(Parser)]
@@ -70,11 +72,22 @@ fn set_subnormals() -> anyhow::Result<()> {
     }
 }
 
+/// Refuses a value of `HYPERPOSE_KERNELS` other than `auto` or `portable`.
+fn check_kernels_env() -> anyhow::Result<()> {
+    use hyperpose_model::simd;
+    match std::env::var(simd::ENV) {
+        Err(std::env::VarError::NotPresent) => Ok(()),
+        Ok(v) if simd::parse_env(&v).is_some() => Ok(()),
+        Ok(other) => anyhow::bail!("{}={other}: expected auto or portable", simd::ENV),
+        Err(e) => anyhow::bail!("{}: {e}", simd::ENV),
+    }
+}
+
 fn main() {
     // Before anything else, while this is the only thread (hyperpose_model::threads).
     hyperpose_model::threads::prefer_serial_elementwise();
     let cli = Cli::parse();
-    let result = set_subnormals().and_then(|()| match cli.command {
+    let result = check_kernels_env().and_then(|()| set_subnormals()).and_then(|()| match cli.command {
         Command::Demo(args) => cmd::demo::run(args),
         Command::Grid(args) => cmd::grid::run(args),
         Command::Train(args) => cmd::train::run(*args),

@@ -108,13 +108,38 @@ fn conv_times_every_trunk_shape_in_each_layout_and_names_the_kernels() {
         }
     }
     // layer1 at 32² input: 8×8 planes, rows of one vector: direct on an AVX2 CPU.
-    #[cfg(target_arch = "x86_64")]
-    let avx2 = std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma");
-    #[cfg(not(target_arch = "x86_64"))]
-    let avx2 = false;
+    let avx2 = hyperpose_model::simd::avx2_fma();
     let layer1 = lines.iter().find(|v| v["layer"] == "layer1" && v["layout"] == "Auto").unwrap();
     assert_eq!(layer1["kernel"], if avx2 { "direct" } else { "per_image" }, "{layer1}");
     let o = hyperpose(&[&args[..], &["--layouts", "auto,fastest"]].concat());
     let err = String::from_utf8_lossy(&o.stderr);
     assert!(!o.status.success() && err.contains("unknown layout `fastest`") && !err.contains("panicked"), "{err}");
+}
+
+#[test]
+fn the_portable_switch_reaches_the_kernels_and_agrees_with_candle() {
+    let run = |env: &str, args: &[&str]| {
+        Command::new(env!("CARGO_BIN_EXE_hyperpose")).args(args).env("HYPERPOSE_KERNELS", env).output().unwrap()
+    };
+    let o = run("portable", &TINY);
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_str(String::from_utf8(o.stdout).unwrap().trim()).unwrap();
+    assert_eq!(v["simd"], "portable (HYPERPOSE_KERNELS=portable)", "{v}");
+    let o = run("auto", &TINY);
+    let v: serde_json::Value = serde_json::from_str(String::from_utf8(o.stdout).unwrap().trim()).unwrap();
+    #[cfg(target_arch = "x86_64")]
+    assert_eq!(
+        v["simd"] == "avx2+fma" || v["simd"] == "avx512f",
+        std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
+        "{v}"
+    );
+    // The portable kernels against candle's ops, value and gradient, in one step.
+    let args = ["bench", "parity", "--backbone-width", "8", "--batch", "4", "--queries", "16", "--level", "1"];
+    let o = run("portable", &[&args[..], &["--device", "cpu", "--kernels", "candle"]].concat());
+    assert!(o.status.success(), "{}", String::from_utf8_lossy(&o.stderr));
+    let v: serde_json::Value = serde_json::from_str(String::from_utf8(o.stdout).unwrap().trim()).unwrap();
+    assert!(v["grad_rel_diff"].as_f64().unwrap() < 1e-3, "{v}");
+    let o = run("sse9", &TINY);
+    let err = String::from_utf8_lossy(&o.stderr);
+    assert!(!o.status.success() && err.contains("HYPERPOSE_KERNELS=sse9: expected auto or portable"), "{err}");
 }

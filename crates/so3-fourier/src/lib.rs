@@ -243,8 +243,16 @@ unsafe fn rows_avx2<K: ChunkKernel>(kernel: &K, rotations: &[[f32; 9]], out: &mu
     kernel.rows(rotations, out)
 }
 
+/// Whether `HYPERPOSE_KERNELS=portable` asks for the portable build on any CPU (as
+/// `hyperpose_model::simd` reads it; this crate stays free of that one), read once.
+#[cfg(target_arch = "x86_64")]
+fn portable_forced() -> bool {
+    static FORCED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();
+    *FORCED.get_or_init(|| std::env::var("HYPERPOSE_KERNELS").is_ok_and(|v| v.trim().eq_ignore_ascii_case("portable")))
+}
+
 /// Runs the kernel over chunks of [`CHUNK_ROWS`] rotations in parallel, with
-/// the AVX2 build when the CPU has it. Each row depends only on its rotation
+/// the AVX2 build when the CPU has it (unless `HYPERPOSE_KERNELS=portable`). Each row depends only on its rotation
 /// and the same arithmetic runs on every path, so the result does not depend
 /// on the number of threads (or on AVX2).
 ///
@@ -259,7 +267,7 @@ fn par_chunks<K: ChunkKernel>(kernel: &K, rotations: &[[f32; 9]], out: &mut [f32
         return;
     }
     #[cfg(target_arch = "x86_64")]
-    let avx2 = std::arch::is_x86_feature_detected!("avx2");
+    let avx2 = std::arch::is_x86_feature_detected!("avx2") && !portable_forced();
     out.par_chunks_mut(CHUNK_ROWS * dim).zip(rotations.par_chunks(CHUNK_ROWS)).for_each(|(out_chunk, rot_chunk)| {
         #[cfg(target_arch = "x86_64")]
         if avx2 {

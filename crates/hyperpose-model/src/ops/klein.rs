@@ -283,7 +283,7 @@ impl KleinMlpOp {
 fn combine<T: WithDType>(pre: &mut [T], p: [&[T]; 4]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if is_x86_feature_detected!("avx2") {
+        if crate::simd::avx2() {
             // SAFETY: the CPU supports AVX2, checked just above.
             return unsafe { combine_avx2(pre, p) };
         }
@@ -322,7 +322,7 @@ fn combine_generic<T: WithDType>(pre: &mut [T], [p0, p1, p2, p3]: [&[T]; 4]) {
 fn split_gradients<T: WithDType>(g: &[T], mask: &[u8], h: usize, parts: &mut [T], stride: usize, bias_row: &mut [T]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if is_x86_feature_detected!("avx2") {
+        if crate::simd::avx2() {
             // SAFETY: the CPU supports AVX2, checked just above.
             return unsafe { split_gradients_avx2(g, mask, h, parts, stride, bias_row) };
         }

@@ -121,11 +121,11 @@ unsafe fn epilogue_avx2<T: WithDType>(pre: &[T], b1: &[T], w2: &[T], b2: T, out:
 pub(super) fn epilogue<T: WithDType>(pre: &[T], b1: &[T], w2: &[T], b2: T, out: &mut [T], mask: &mut [u8]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if is_x86_feature_detected!("avx512f") {
+        if crate::simd::avx512f() {
             // SAFETY: the CPU supports AVX-512F, checked just above.
             return unsafe { epilogue_avx512(pre, b1, w2, b2, out, mask) };
         }
-        if is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma") {
+        if crate::simd::avx2_fma() {
             // SAFETY: the CPU supports AVX2 and FMA, checked just above.
             return unsafe { epilogue_avx2(pre, b1, w2, b2, out, mask) };
         }

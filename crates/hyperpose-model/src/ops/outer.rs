@@ -123,9 +123,9 @@ const SUB_ROWS: usize = 24;
 /// `dyt` is scratch for those rows' `dy`, transposed.
 fn outer_rows(g: &OuterGrad, j0: usize, out: &mut [f32], dyt: &mut Vec<f32>) {
     let (nb, f, n) = (g.nb, g.f, g.n);
-    let rows = out.len() / f;
     #[cfg(target_arch = "x86_64")]
     if super::skinny::available() {
+        let rows = out.len() / f;
         // The kernel reads lanes 0..nb only, so the padding may hold anything.
         let nbp = nb.div_ceil(8) * 8;
         dyt.resize(rows * nbp, 0.0);

@@ -25,7 +25,7 @@ use std::arch::x86_64::*;
 
 /// Whether the CPU runs these kernels (AVX2 and FMA).
 pub(crate) fn available() -> bool {
-    is_x86_feature_detected!("avx2") && is_x86_feature_detected!("fma")
+    crate::simd::avx2_fma()
 }
 
 /// Weight rows per tile of [`forward`]: six rows by sixteen images are twelve accumulators,
