@@ -127,9 +127,13 @@ fn the_portable_switch_reaches_the_kernels_and_agrees_with_candle() {
     assert_eq!(v["simd"], "portable (HYPERPOSE_KERNELS=portable)", "{v}");
     let o = run("auto", &TINY);
     let v: serde_json::Value = serde_json::from_str(String::from_utf8(o.stdout).unwrap().trim()).unwrap();
+    // `auto` detects: one of the SIMD levels on x86-64 (or none on an old CPU), none elsewhere.
+    let simd = v["simd"].as_str().unwrap_or_default();
+    let detected: &[&str] = if cfg!(target_arch = "x86_64") { &["avx512f", "avx2+fma", "avx2"] } else { &[] };
+    assert!(detected.contains(&simd) || simd == "portable (this CPU)", "{v}");
     #[cfg(target_arch = "x86_64")]
     assert_eq!(
-        v["simd"] == "avx2+fma" || v["simd"] == "avx512f",
+        simd == "avx2+fma" || simd == "avx512f",
         std::is_x86_feature_detected!("avx2") && std::is_x86_feature_detected!("fma"),
         "{v}"
     );
