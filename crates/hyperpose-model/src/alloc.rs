@@ -29,3 +29,15 @@ pub fn tune_allocator() -> bool {
         false
     }
 }
+
+#[cfg(test)]
+mod tests {
+    #[test]
+    fn the_settings_apply_on_glibc_and_nowhere_else() {
+        // glibc accepts all three on every architecture (x86-64 and aarch64 in CI).
+        assert_eq!(super::tune_allocator(), cfg!(all(target_os = "linux", target_env = "gnu")));
+        // The heap still serves a large block after the change.
+        let v = vec![1u8; 64 << 20];
+        assert_eq!(v.iter().map(|&b| usize::from(b)).sum::<usize>(), 64 << 20);
+    }
+}
