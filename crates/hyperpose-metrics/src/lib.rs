@@ -16,6 +16,9 @@
 //! * Single estimates ([`estimate`]): gradient-ascent [`refine`]ment on any closure, errors
 //!   as the minimum over annotations, Acc@15 / Acc@30 / median.
 //! * Modes ([`modes`]): non-maximum suppression on the grid and a mode count.
+//! * Sampling ([`sample`]): rotations drawn from a grid density (a cell by its mass, then a
+//!   uniform point inside it), and the coarse-to-fine density that reaches levels 6 and 7 by
+//!   scoring only the cells that hold the mass ([`coarse_to_fine`]).
 //! * [`Report`]: per-class tables (serde JSON) and Markdown in the paper's layout.
 //! * [`GridEvaluator`]: all of the above for any [`DensityModel`] (a trait with one
 //!   method: logits at rotations), as `hyperpose eval` uses it.
@@ -55,6 +58,7 @@ pub mod image;
 pub mod likelihood;
 pub mod modes;
 pub mod report;
+pub mod sample;
 pub mod spread;
 
 pub use annotations::{error_deg, rotations_from_row_major, AnnotationSet, IndexKind};
@@ -68,4 +72,5 @@ pub use image::{evaluate_image, AnnotationLikelihood};
 pub use likelihood::{log_likelihood_exact, log_likelihood_nearest, mean_log_likelihood, LikelihoodMode};
 pub use modes::{estimate_mode_count, top_modes, Mode, ModeCountOptions};
 pub use report::{ClassMetrics, ImageMetrics, Report, ReportBuilder};
+pub use sample::{coarse_to_fine, sample_grid, Cell, CoarseToFine, SparseDensity, MAX_FINE_LEVEL};
 pub use spread::{spread, spread_deg, spread_with_tolerance, RotationSource, SPREAD_TOLERANCE};

@@ -43,8 +43,8 @@ use std::sync::{Arc, Mutex};
 use candle_core::{Device, Tensor};
 use hyperpose_data::objects::fit_image;
 use hyperpose_metrics::{
-    estimate_mode_count, refine_estimate, top_modes, DensityModel, EvalError, GridDensity, Mode, ModeCountOptions,
-    RefineOptions,
+    coarse_to_fine, estimate_mode_count, refine_estimate, top_modes, CoarseToFine, DensityModel, EvalError,
+    GridDensity, Mode, ModeCountOptions, RefineOptions, SparseDensity,
 };
 use nalgebra::Rotation3;
 use so3_grid::HopfGrid;
@@ -286,6 +286,24 @@ impl Predictor {
             num_modes_capped: num_modes >= count.max_modes,
             density,
         })
+    }
+
+    /// `n` rotations drawn from the density of one image on `grid`, reproducibly from `seed`: a
+    /// cell by its probability, then a uniform rotation inside the cell
+    /// ([`hyperpose_metrics::sample_grid`]), so that samples are continuous, not grid points.
+    pub fn sample(&self, image: &image::RgbImage, grid: &HopfGrid, n: usize, seed: u64) -> Result<Vec<Rotation3<f64>>> {
+        use rand::SeedableRng;
+        let density = self.density(image, grid)?;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+        hyperpose_metrics::sample_grid(grid, &density, n, &mut rng).map_err(|e| ModelError::Invalid(e.to_string()))
+    }
+
+    /// The density of one image from a coarse level down to a fine one (up to 7), scoring only
+    /// the children of the most probable cells of each level ([`hyperpose_metrics::coarse_to_fine`]):
+    /// modes and samples at resolutions the full grid cannot reach, at a fraction of its cost.
+    pub fn coarse_to_fine(&self, image: &image::RgbImage, opts: &CoarseToFine) -> Result<SparseDensity> {
+        let prepared = self.prepare(image)?;
+        coarse_to_fine(&ModelDensity(&self.model), &prepared, opts).map_err(eval_error)
     }
 
     /// `grid`'s rotations as float32 rows, built once per grid level.

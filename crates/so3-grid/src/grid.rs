@@ -317,6 +317,6 @@ impl HopfGrid {
 
 /// Columns of `B = Rx(azimuth)·Rz(polar)` from (cos polar, sin polar, cos az, sin az).
 #[inline]
-fn base_columns(&[ct, st, cp, sp]: &[f64; 4]) -> [[f64; 3]; 3] {
+pub(crate) fn base_columns(&[ct, st, cp, sp]: &[f64; 4]) -> [[f64; 3]; 3] {
     [[ct, cp * st, sp * st], [-st, cp * ct, sp * ct], [0.0, -sp, cp]]
 }

@@ -23,6 +23,7 @@
 
 #![warn(missing_docs)]
 
+pub mod cells;
 pub mod euler;
 pub mod grid;
 pub mod healpix;
@@ -31,6 +32,7 @@ pub mod rotation;
 pub mod symmetry;
 pub mod wigner;
 
+pub use cells::{cell_children, cells_at_level, hopf_coordinates, hopf_rotation, rotation_in_cell, TiltCell};
 pub use euler::{euler_to_rotation, rotation_to_euler, EulerConvention, EulerOrder};
 pub use grid::{GridError, HopfGrid, MAX_LEVEL};
 pub use nalgebra::{Matrix3, Rotation3, UnitQuaternion, Vector3};
