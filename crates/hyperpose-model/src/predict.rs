@@ -137,6 +137,26 @@ pub struct Prediction {
     pub num_modes_capped: bool,
 }
 
+/// What [`Predictor::predict_coarse_to_fine`] says of one image: [`Prediction`]'s fields over
+/// the coarse-to-fine density.
+#[derive(Debug, Clone)]
+pub struct SparsePrediction {
+    /// The cells coarse to fine ended with.
+    pub density: SparseDensity,
+    /// The single estimate: the densest cell's centre, refined when asked.
+    pub mode: Rotation3<f64>,
+    /// Log density (volume π²) at [`SparsePrediction::mode`].
+    pub mode_log_density: f64,
+    /// The densest cells, pairwise more than the separation apart.
+    pub top_modes: Vec<Mode>,
+    /// Differential entropy in nats of the piecewise-constant density.
+    pub entropy: f64,
+    /// Separated modes within 10 % of the highest density.
+    pub num_modes: usize,
+    /// The count hit its cap: a continuous symmetry or a flat density.
+    pub num_modes_capped: bool,
+}
+
 /// A trained model with the configuration it was trained with.
 pub struct Predictor {
     model: Model,
@@ -304,6 +324,49 @@ impl Predictor {
     pub fn coarse_to_fine(&self, image: &image::RgbImage, opts: &CoarseToFine) -> Result<SparseDensity> {
         let prepared = self.prepare(image)?;
         coarse_to_fine(&ModelDensity(&self.model), &prepared, opts).map_err(eval_error)
+    }
+
+    /// [`Predictor::predict`] on the coarse-to-fine density instead of a full grid: the mode
+    /// (refined when asked), the top separated modes, the entropy and a mode count, from
+    /// `c2f.level`'s cells where they were expanded.
+    pub fn predict_coarse_to_fine(
+        &self,
+        image: &image::RgbImage,
+        c2f: &CoarseToFine,
+        opts: &PredictOptions,
+    ) -> Result<SparsePrediction> {
+        if !(opts.min_separation_deg.is_finite() && opts.min_separation_deg >= 0.0) {
+            return Err(ModelError::Invalid(format!(
+                "the separation of modes must be a non-negative number of degrees, got {}",
+                opts.min_separation_deg
+            )));
+        }
+        let prepared = self.prepare(image)?;
+        let model = ModelDensity(&self.model);
+        let density = coarse_to_fine(&model, &prepared, c2f).map_err(eval_error)?;
+        let invalid = |e: hyperpose_metrics::MetricsError| ModelError::Invalid(e.to_string());
+        let separation = opts.min_separation_deg.to_radians();
+        let top = density.top_modes(opts.top_k.max(1), separation).map_err(invalid)?;
+        let start = top[0].rotation;
+        let mode = match &opts.refine {
+            None => start,
+            Some(r) => refine_estimate(&model, &prepared, &start, r).map_err(eval_error)?,
+        };
+        let mode_logit = model.logits(&prepared, &[so3_grid::to_row_major_f32(&mode)])?[0];
+        // The mode count of `estimate_mode_count`: separated modes within 10 % of the highest.
+        let count = ModeCountOptions { min_separation: separation, ..ModeCountOptions::default() };
+        let all = density.top_modes(count.max_modes, separation).map_err(invalid)?;
+        let floor = all[0].log_density + count.relative_threshold.ln();
+        let num_modes = all.iter().filter(|m| m.log_density >= floor).count();
+        Ok(SparsePrediction {
+            mode,
+            mode_log_density: density.log_density_of_logit(f64::from(mode_logit)),
+            top_modes: top.into_iter().take(opts.top_k).collect(),
+            entropy: density.entropy(),
+            num_modes,
+            num_modes_capped: num_modes >= count.max_modes,
+            density,
+        })
     }
 
     /// `grid`'s rotations as float32 rows, built once per grid level.

@@ -46,14 +46,14 @@ pub fn write_grid(level: u32, dtype: Dtype, out: &Path) -> Result<GridWritten> {
             let mut buf = vec![0f64; 9 * n];
             grid.write_row_major_f64(&mut buf);
             let built = start.elapsed();
-            write_npy(out, n, &buf)?;
+            write_npy(out, n, &buf, "the grid")?;
             (built, 8 * buf.len())
         }
         Dtype::F32 => {
             let mut buf = vec![0f32; 9 * n];
             grid.write_row_major_f32(&mut buf);
             let built = start.elapsed();
-            write_npy(out, n, &buf)?;
+            write_npy(out, n, &buf, "the grid")?;
             (built, 4 * buf.len())
         }
     };
@@ -75,7 +75,7 @@ fn npy_header(descr: &str, n: usize) -> Vec<u8> {
 }
 
 /// A float type as `.npy` stores it.
-trait NpyFloat: bytemuck::Pod {
+pub(crate) trait NpyFloat: bytemuck::Pod {
     /// NumPy's little-endian type string.
     const DESCR: &'static str;
 }
@@ -88,11 +88,11 @@ impl NpyFloat for f32 {
     const DESCR: &'static str = "<f4";
 }
 
-/// Writes `[n, 3, 3]` values to `path` through a sibling temporary file (fsynced, then
+/// Writes `[n, 3, 3]` values (`what`, for errors) to `path` through a sibling temporary file (fsynced, then
 /// renamed), so that a failure never leaves a truncated array behind. The values go out as one
 /// write of the buffer itself (no per-element encoding): the level-5 grid's 170 MB then take
 /// about as long as copying the file.
-fn write_npy<T: NpyFloat>(path: &Path, n: usize, data: &[T]) -> Result<()> {
+pub(crate) fn write_npy<T: NpyFloat>(path: &Path, n: usize, data: &[T], what: &str) -> Result<()> {
     atomic_write_with(path, |tmp| {
         let io = |e| ModelError::io(tmp, e);
         let mut out = std::fs::File::create(tmp).map_err(io)?;
@@ -109,7 +109,7 @@ fn write_npy<T: NpyFloat>(path: &Path, n: usize, data: &[T]) -> Result<()> {
         }
         Ok(())
     })
-    .with_context(|| format!("cannot write the grid to {}", path.display()))
+    .with_context(|| format!("cannot write {what} to {}", path.display()))
 }
 
 #[cfg(test)]

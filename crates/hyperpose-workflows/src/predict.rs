@@ -36,7 +36,7 @@
 use crate::common::{check_grid_level, check_output_path, load_predictor};
 use anyhow::{anyhow, bail, Context, Result};
 use hyperpose_data::pascal3d::load_image;
-use hyperpose_model::predict::{PredictOptions, Prediction};
+use hyperpose_model::predict::{PredictOptions, Prediction, SparsePrediction};
 use npyz::WriterBuilder;
 use serde::Serialize;
 use so3_grid::{to_row_major, HopfGrid, Rotation3, UnitQuaternion};
@@ -65,6 +65,17 @@ pub struct PredictRequest {
     /// Crop every image to this object box first (`[x0, y0, x1, y1]`, pixel edges), as
     /// training crops boxed datasets.
     pub bbox: Option<[f64; 4]>,
+    /// Rotations to draw from each image's density (0: none), listed in the report as
+    /// quaternions.
+    pub samples: usize,
+    /// Write the samples as float64 .npy `[samples, 3, 3]` (row-major matrices) here (one image
+    /// only).
+    pub samples_out: Option<PathBuf>,
+    /// Seed of the samples.
+    pub seed: u64,
+    /// Go coarse to fine down to this level (5 to 7) for the modes and samples instead of
+    /// scoring the whole grid of `grid_level` ([`hyperpose_metrics::coarse_to_fine`]).
+    pub fast_level: Option<u32>,
 }
 
 impl PredictRequest {
@@ -80,6 +91,10 @@ impl PredictRequest {
             plot: None,
             device: "cpu".into(),
             bbox: None,
+            samples: 0,
+            samples_out: None,
+            seed: 0,
+            fast_level: None,
         }
     }
 }
@@ -109,12 +124,9 @@ impl ModeOut {
     /// `r` with its log density.
     pub fn new(r: &Rotation3<f64>, log_density: f64) -> ModeOut {
         let m = to_row_major(r);
-        let q = UnitQuaternion::from_rotation_matrix(r);
-        // One of ±q: the one with w ≥ 0, for a stable printout.
-        let s = if q.w < 0.0 { -1.0 } else { 1.0 };
         ModeOut {
             rotation: [[m[0], m[1], m[2]], [m[3], m[4], m[5]], [m[6], m[7], m[8]]],
-            quaternion_wxyz: [s * q.w, s * q.i, s * q.j, s * q.k],
+            quaternion_wxyz: quaternion_wxyz(r),
             log_density,
         }
     }
@@ -137,6 +149,21 @@ pub struct ImagePrediction {
     pub num_modes: usize,
     /// The count hit its cap (continuous symmetry or flat density).
     pub num_modes_capped: bool,
+    /// Rotations drawn from the density, as unit quaternions (w, x, y, z) with w ≥ 0.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub samples_wxyz: Option<Vec<[f64; 4]>>,
+    /// Rotations the model scored coarse to fine (`--fast-level`; the full grid scores all of
+    /// its own).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub evaluations: Option<usize>,
+}
+
+/// `r` as a unit quaternion (w, x, y, z) with w ≥ 0.
+pub fn quaternion_wxyz(r: &Rotation3<f64>) -> [f64; 4] {
+    let q = UnitQuaternion::from_rotation_matrix(r);
+    // One of ±q: the one with w ≥ 0, for a stable printout.
+    let s = if q.w < 0.0 { -1.0 } else { 1.0 };
+    [s * q.w, s * q.i, s * q.j, s * q.k]
 }
 
 impl ImagePrediction {
@@ -150,6 +177,23 @@ impl ImagePrediction {
             entropy: p.entropy,
             num_modes: p.num_modes,
             num_modes_capped: p.num_modes_capped,
+            samples_wxyz: None,
+            evaluations: None,
+        }
+    }
+
+    /// The report of a coarse-to-fine `prediction` down to its density's level.
+    pub fn from_sparse(path: &Path, p: &SparsePrediction) -> ImagePrediction {
+        ImagePrediction {
+            image: path.display().to_string(),
+            grid_level: p.density.level(),
+            mode: ModeOut::new(&p.mode, p.mode_log_density),
+            top_modes: p.top_modes.iter().map(|m| ModeOut::new(&m.rotation, m.log_density)).collect(),
+            entropy: p.entropy,
+            num_modes: p.num_modes,
+            num_modes_capped: p.num_modes_capped,
+            samples_wxyz: None,
+            evaluations: Some(p.density.evaluations()),
         }
     }
 }
@@ -179,6 +223,29 @@ pub fn predict(req: &PredictRequest, mut each: impl FnMut(&ImagePrediction) -> R
         check_output_path(out)?;
         hyperpose_viz::Format::from_path(out)?;
     }
+    if let Some(out) = &req.samples_out {
+        if req.images.len() != 1 {
+            bail!("--samples-out takes exactly one image ({} given)", req.images.len());
+        }
+        if req.samples == 0 {
+            bail!("--samples-out needs --samples N (the number of rotations to draw)");
+        }
+        check_output_path(out)?;
+    }
+    let c2f = match req.fast_level {
+        None => None,
+        Some(level) => {
+            if !(3..=hyperpose_metrics::MAX_FINE_LEVEL).contains(&level) {
+                bail!("--fast-level {level}: coarse to fine goes from level 2 down to a level from 3 to 7");
+            }
+            if req.density_out.is_some() || req.plot.is_some() {
+                bail!(
+                    "--density-out and --plot need the full grid (--grid-level); --fast-level scores only part of it"
+                );
+            }
+            Some(hyperpose_metrics::CoarseToFine { level, ..hyperpose_metrics::CoarseToFine::default() })
+        }
+    };
     let images =
         req.images.iter().map(|p| load_image(p).context("cannot read an image")).collect::<Result<Vec<_>>>()?;
     if let Some(b) = req.bbox {
@@ -194,14 +261,36 @@ pub fn predict(req: &PredictRequest, mut each: impl FnMut(&ImagePrediction) -> R
         // Without a box the model resizes the whole image, as training resizes SYMSOL.
         let cropped = req.bbox.map(|b| predictor.preprocess(image, Some(b)));
         let image = cropped.as_ref().unwrap_or(image);
-        let p = predictor.predict(image, &grid, &req.options).with_context(what)?;
-        if let Some(out) = &req.density_out {
-            write_density(out, &p.density.log_densities_f32())?;
+        let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(req.seed);
+        let (mut report, samples) = match &c2f {
+            Some(c2f) => {
+                let p = predictor.predict_coarse_to_fine(image, c2f, &req.options).with_context(what)?;
+                (ImagePrediction::from_sparse(path, &p), p.density.sample(req.samples, &mut rng))
+            }
+            None => {
+                let p = predictor.predict(image, &grid, &req.options).with_context(what)?;
+                if let Some(out) = &req.density_out {
+                    write_density(out, &p.density.log_densities_f32())?;
+                }
+                if let Some(out) = &req.plot {
+                    crate::plot::save_density_plot(out, &grid, p.density.logits(), &[], Some(image))?;
+                }
+                let samples = if req.samples > 0 {
+                    hyperpose_metrics::sample_grid(&grid, &p.density, req.samples, &mut rng)?
+                } else {
+                    Vec::new()
+                };
+                (ImagePrediction::new(path, req.grid_level, &p), samples)
+            }
+        };
+        if req.samples > 0 {
+            report.samples_wxyz = Some(samples.iter().map(quaternion_wxyz).collect());
         }
-        if let Some(out) = &req.plot {
-            crate::plot::save_density_plot(out, &grid, p.density.logits(), &[], Some(image))?;
+        if let Some(out) = &req.samples_out {
+            let rows: Vec<f64> = samples.iter().flat_map(to_row_major).collect();
+            crate::grid::write_npy(out, samples.len(), &rows, "the samples")?;
         }
-        each(&ImagePrediction::new(path, req.grid_level, &p))?;
+        each(&report)?;
     }
     Ok(())
 }
@@ -221,6 +310,9 @@ pub fn text(p: &ImagePrediction) -> String {
         let _ = writeln!(s, "        [{:8.4} {:8.4} {:8.4}]", row[0], row[1], row[2]);
     }
     let _ = writeln!(s, "  entropy {:.3} nats (uniform: 2.289)", p.entropy);
+    if let Some(n) = p.evaluations {
+        let _ = writeln!(s, "  coarse to fine: {n} rotations scored");
+    }
     let capped = if p.num_modes_capped { "+ (continuous or flat)" } else { "" };
     let _ = writeln!(s, "  symmetric modes: {}{capped}", p.num_modes);
     for (i, m) in p.top_modes.iter().enumerate() {
@@ -235,6 +327,12 @@ pub fn text(p: &ImagePrediction) -> String {
             q[2],
             q[3]
         );
+    }
+    if let Some(samples) = &p.samples_wxyz {
+        let _ = writeln!(s, "  {} samples, the first:", samples.len());
+        for q in samples.iter().take(3) {
+            let _ = writeln!(s, "      quaternion ({:.4}, {:.4}, {:.4}, {:.4})", q[0], q[1], q[2], q[3]);
+        }
     }
     s
 }
@@ -310,6 +408,58 @@ mod tests {
         assert!((total - 1.0).abs() < 1e-3, "{total}");
         // Several images in text mode.
         assert_eq!(run(args(run_dir, vec![png.clone(), png])).unwrap().len(), 2);
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn samples_are_listed_and_written_and_coarse_to_fine_reports_its_cost() {
+        let dir = scratch("predict-samples");
+        let run_dir = tiny_run(&dir);
+        let png = dir.join("in.png");
+        image::RgbImage::from_fn(32, 32, |x, y| image::Rgb([(x * 8) as u8, (y * 8) as u8, 60])).save(&png).unwrap();
+        let npy = dir.join("samples.npy");
+        let a = PredictRequest {
+            samples: 7,
+            samples_out: Some(npy.clone()),
+            seed: 3,
+            ..args(run_dir.clone(), vec![png.clone()])
+        };
+        let p = run(a.clone()).unwrap();
+        let listed = p[0].samples_wxyz.as_ref().unwrap();
+        assert_eq!(listed.len(), 7);
+        let bytes = std::fs::read(&npy).unwrap();
+        let file = npyz::NpyFile::new(&bytes[..]).unwrap();
+        assert_eq!(file.shape(), &[7, 3, 3]);
+        let rows: Vec<f64> = file.into_vec().unwrap();
+        // The file's matrices are the listed quaternions, and proper rotations.
+        for (q, m) in listed.iter().zip(rows.chunks_exact(9)) {
+            let r = so3_grid::Rotation3::from_matrix_unchecked(so3_grid::Matrix3::from_row_slice(m));
+            assert!((quaternion_wxyz(&r).iter().zip(q).map(|(a, b)| (a - b).abs()).sum::<f64>()) < 1e-9);
+            assert!((r.matrix().determinant() - 1.0).abs() < 1e-9);
+        }
+        // The same seed, the same samples; another seed, others.
+        assert_eq!(run(a.clone()).unwrap()[0].samples_wxyz, p[0].samples_wxyz);
+        assert_ne!(run(PredictRequest { seed: 4, ..a }).unwrap()[0].samples_wxyz, p[0].samples_wxyz);
+        let fast = PredictRequest { fast_level: Some(4), samples: 5, ..args(run_dir.clone(), vec![png.clone()]) };
+        let f = run(fast).unwrap();
+        assert_eq!(f[0].grid_level, 4);
+        assert!(f[0].evaluations.unwrap() < 294_912 && f[0].samples_wxyz.as_ref().unwrap().len() == 5, "{f:?}");
+        assert!(text(&f[0]).contains("coarse to fine"));
+        for (req, want) in [
+            (PredictRequest { fast_level: Some(8), ..args(run_dir.clone(), vec![png.clone()]) }, "from 3 to 7"),
+            (
+                PredictRequest {
+                    fast_level: Some(5),
+                    density_out: Some(dir.join("d.npy")),
+                    ..args(run_dir.clone(), vec![png.clone()])
+                },
+                "need the full grid",
+            ),
+            (PredictRequest { samples_out: Some(dir.join("s.npy")), ..args(run_dir, vec![png]) }, "needs --samples"),
+        ] {
+            let msg = format!("{:#}", run(req).unwrap_err());
+            assert!(msg.contains(want), "{msg}");
+        }
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

@@ -47,6 +47,25 @@ pub struct Args {
     /// whole image; a Pascal3D+ annotation's 1-based `[x1 y1 x2 y2]` is `x1-1,y1-1,x2,y2`).
     #[arg(long, value_name = "X0,Y0,X1,Y1", value_parser = parse_bbox, allow_hyphen_values = true)]
     pub bbox: Option<[f64; 4]>,
+    /// Draw N rotations from each image's density (a cell by its mass, then a uniform rotation
+    /// inside it: continuous, not grid points); the JSON lists them as quaternions
+    /// (`samples_wxyz`).
+    #[arg(long, value_name = "N", default_value_t = 0)]
+    pub samples: usize,
+    /// Write the samples as float64 .npy `[N, 3, 3]` (row-major matrices, as `hyperpose grid`
+    /// writes rotations) to this file (one image only; needs --samples).
+    #[arg(long)]
+    pub samples_out: Option<PathBuf>,
+    /// Seed of the samples.
+    #[arg(long, default_value_t = 0)]
+    pub seed: u64,
+    /// Coarse to fine: score the level-2 grid, then only the children of its 256 most probable
+    /// cells, level by level down to this level (3 to 7; 6 and 7 are finer than --grid-level can
+    /// go), for the modes, entropy and samples. Much faster than the full grid and exact where
+    /// the mass sits in the expanded cells; a mode narrower than a level-2 cell that scores low
+    /// there can be missed (docs/sampling.md). Not with --density-out or --plot.
+    #[arg(long, value_name = "LEVEL")]
+    pub fast_level: Option<u32>,
 }
 
 /// Predicts each image and prints its report (text, or one JSON object per line).
@@ -64,6 +83,10 @@ pub fn run(a: Args) -> Result<()> {
         plot: a.plot,
         device: a.device,
         bbox: a.bbox,
+        samples: a.samples,
+        samples_out: a.samples_out,
+        seed: a.seed,
+        fast_level: a.fast_level,
     };
     predict(&request, |p| {
         if a.json {
