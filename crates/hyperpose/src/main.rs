@@ -13,6 +13,7 @@ mod cmd {
     pub mod predict;
     pub mod quality;
     pub mod render;
+    pub mod serve;
     pub mod train;
 }
 
@@ -56,6 +57,8 @@ enum Command {
     Predict(cmd::predict::Args),
     /// Draw figures (PNG/SVG): IPDF's distribution plot, the grid, training curves.
     Plot(cmd::plot::Args),
+    /// Serve a trained run over HTTP: predictions, densities and a browser page (docs/serving.md).
+    Serve(cmd::serve::Args),
 }
 
 /// Flushes subnormals on this thread, rayon's pool and candle's workers unless
@@ -97,6 +100,7 @@ fn main() {
         Command::Eval(args) => cmd::eval::run(*args),
         Command::Predict(args) => cmd::predict::run(args),
         Command::Plot(args) => cmd::plot::run(args),
+        Command::Serve(args) => cmd::serve::run(args),
     });
     if let Err(err) = result {
         eprintln!("error: {}", one_line(&err));

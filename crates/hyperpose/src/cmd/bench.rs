@@ -141,6 +141,26 @@ pub enum What {
         #[arg(long, default_value = "auto,per-image,batched")]
         layouts: String,
     },
+    /// `hyperpose serve` under load: the server in this process on 127.0.0.1:0, `/v1/predict`
+    /// from 1, 4 and 16 concurrent clients, one JSON line per client count (requests/s, p50
+    /// and p99 latency in ms), and a line for the Predictor called image after image.
+    Serve {
+        /// Run folder written by `hyperpose train`.
+        #[arg(long)]
+        checkpoint: std::path::PathBuf,
+        /// Requests per client count (and for the direct line).
+        #[arg(long, default_value_t = 200)]
+        requests: usize,
+        /// Comma-separated numbers of concurrent clients.
+        #[arg(long, default_value = "1,4,16", value_delimiter = ',')]
+        clients: Vec<usize>,
+        /// Grid level of each request.
+        #[arg(long, default_value_t = hyperpose_serve::DEFAULT_LEVEL)]
+        level: u32,
+        /// The server's batching and limits.
+        #[command(flatten)]
+        server: super::serve::ServerFlags,
+    },
     /// The SYMSOL-lite benchmark (docs/results.md): HyperPosePDF against IPDF at an equal
     /// wall-clock budget; JSON, a Markdown table and side-by-side plots.
     Quality(super::quality::Args),
@@ -150,6 +170,11 @@ pub enum What {
 pub fn run(args: Args) -> anyhow::Result<()> {
     let lines = match args.what {
         What::Quality(a) => return super::quality::run(a),
+        What::Serve { checkpoint, requests, clients, level, server } => {
+            let opts =
+                hyperpose_serve::bench::BenchOptions { serve: server.options(checkpoint)?, requests, clients, level };
+            return hyperpose_serve::bench::bench_serve(&opts, |line| println!("{line}"));
+        }
         What::Parity { model, batch, queries, device, kernels, reference_device, reference_kernels, level } => {
             let spec = model.spec(batch, queries, device);
             vec![parity_line(&spec, &kernels, (&reference_device, &reference_kernels), level)?]
