@@ -17,7 +17,7 @@ use hyperpose_metrics::{
 };
 use hyperpose_model::predict::{ModelDensity, PredictOptions, Prediction, Predictor};
 use hyperpose_viz::{DistributionPlot, Figure};
-use hyperpose_workflows::predict::{ImagePrediction, ModeOut};
+use hyperpose_workflows::predict::{quaternion_wxyz, ImagePrediction};
 use nalgebra::Rotation3;
 use so3_grid::HopfGrid;
 use tokio::sync::oneshot;
@@ -27,16 +27,13 @@ use crate::error::{panic_message, ApiError};
 /// The `image` field of a served prediction (`hyperpose predict` puts the file's path there).
 pub const UPLOAD_NAME: &str = "upload";
 
-/// What `/v1/predict` answers: `hyperpose predict --json`'s object, plus samples and the plot
-/// when asked.
+/// What `/v1/predict` answers: `hyperpose predict --json`'s object (with `samples_wxyz` when
+/// asked, as `predict --samples`), plus the plot when asked.
 #[derive(Debug, Clone, serde::Serialize)]
 pub struct PredictResponse {
     /// The fields and numbers of `hyperpose predict --json`.
     #[serde(flatten)]
     pub prediction: ImagePrediction,
-    /// Rotations drawn from the density, as unit quaternions (w, x, y, z) with w ≥ 0.
-    #[serde(skip_serializing_if = "Option::is_none")]
-    pub samples: Option<Vec<[f64; 4]>>,
     /// The distribution plot (IPDF's Mollweide/Hopf figure) as an SVG document.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub plot_svg: Option<String>,
@@ -250,17 +247,14 @@ impl Worker {
                         Some(plot(&other.grid, &logits, &job.image)?)
                     }
                 };
-                let samples = match t.samples {
-                    None => None,
-                    Some((n, seed)) => Some(
-                        sample(&self.predictor, &job.image, &entry.grid, n, seed)?
-                            .iter()
-                            .map(|r| ModeOut::new(r, 0.0).quaternion_wxyz)
-                            .collect(),
-                    ),
-                };
-                let prediction = ImagePrediction::new(Path::new(UPLOAD_NAME), job.level, &p);
-                Ok(Output::Predict(Box::new(PredictResponse { prediction, samples, plot_svg })))
+                let mut prediction = ImagePrediction::new(Path::new(UPLOAD_NAME), job.level, &p);
+                if let Some((n, seed)) = t.samples {
+                    // The model library's sampler on the image alone: `predict --samples N --seed S`'s
+                    // rotations.
+                    let drawn = self.predictor.sample(&job.image, &entry.grid, n, seed)?;
+                    prediction.samples_wxyz = Some(drawn.iter().map(quaternion_wxyz).collect());
+                }
+                Ok(Output::Predict(Box::new(PredictResponse { prediction, plot_svg })))
             }
             Task::LogDensity(rotations) => {
                 let queries: Vec<[f32; 9]> = rotations.iter().map(so3_grid::to_row_major_f32).collect();
@@ -335,21 +329,6 @@ fn plot(grid: &HopfGrid, logits: &[f32], image: &image::RgbImage) -> Result<Stri
     let plot = DistributionPlot::from_grid_log_density(grid, logits, &[], Some(image))
         .map_err(|e| ApiError::internal(format!("cannot draw the plot: {e}")))?;
     Ok(plot.to_svg_string())
-}
-
-/// Rotations drawn from the density of `image` on `grid`.
-// needs Predictor::sample (being added to hyperpose-model); until then `samples` is a 501.
-fn sample(
-    _predictor: &Predictor,
-    _image: &image::RgbImage,
-    _grid: &HopfGrid,
-    _n: usize,
-    _seed: u64,
-) -> Result<Vec<Rotation3<f64>>, ApiError> {
-    Err(ApiError::new(
-        StatusCode::NOT_IMPLEMENTED,
-        "samples are not available in this build: the model library has no sampler yet (Predictor::sample)",
-    ))
 }
 
 #[cfg(test)]

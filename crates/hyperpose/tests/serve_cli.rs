@@ -178,7 +178,6 @@ fn assert_same_prediction(served: &Value, cli: &Value, exact: bool) {
         let mut v = v.clone();
         let o = v.as_object_mut().unwrap();
         o.remove("image");
-        o.remove("samples");
         o.remove("plot_svg");
         v
     };
@@ -266,21 +265,13 @@ fn every_endpoint_answers_with_predicts_numbers() {
     let served = post(&a, &server.url("/v1/predict?level=2&plot=svg"), "image/png", &png, &[]).json();
     let svg = served["plot_svg"].as_str().unwrap();
     assert!(svg.starts_with("<svg") && svg.contains("class=\"point\""), "{}", &svg[..200.min(svg.len())]);
-    // Samples: drawn by the model library's sampler, or a 501 that says it is missing.
-    let sampled = post(&a, &server.url("/v1/predict?level=2&samples=7&seed=3"), "image/png", &png, &[]);
-    if sampled.status == 200 {
-        let s = sampled.json();
-        let samples = s["samples"].as_array().unwrap();
-        assert_eq!(samples.len(), 7);
-        for q in samples {
-            let q: Vec<f64> = q.as_array().unwrap().iter().map(|v| v.as_f64().unwrap()).collect();
-            assert!((q.iter().map(|v| v * v).sum::<f64>() - 1.0).abs() < 1e-9 && q[0] >= 0.0, "{q:?}");
-        }
-        let again = post(&a, &server.url("/v1/predict?level=2&samples=7&seed=3"), "image/png", &png, &[]).json();
-        assert_eq!(again["samples"], s["samples"], "the same seed draws the same rotations");
-    } else {
-        assert!(sampled.error(501).contains("sampler"));
-    }
+    // Samples: `predict --samples N --seed S`'s rotations.
+    let sampled = post(&a, &server.url("/v1/predict?level=2&samples=7&seed=3"), "image/png", &png, &[]).json();
+    assert_eq!(sampled["samples_wxyz"].as_array().unwrap().len(), 7);
+    let cli = cli_predict(&img, &["--grid-level", "2", "--samples", "7", "--seed", "3"]);
+    assert_same_prediction(&sampled, &cli, true);
+    let other = post(&a, &server.url("/v1/predict?level=2&samples=7&seed=4"), "image/png", &png, &[]).json();
+    assert_ne!(other["samples_wxyz"], sampled["samples_wxyz"]);
 
     // The density as .npy, equal to `predict --density-out`.
     let npy = post(&a, &server.url("/v1/density?level=2"), "image/png", &png, &[]);
