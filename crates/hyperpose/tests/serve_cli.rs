@@ -20,7 +20,8 @@ fn hyperpose() -> Command {
 fn run_dir() -> &'static Path {
     static RUN: OnceLock<PathBuf> = OnceLock::new();
     RUN.get_or_init(|| {
-        let dir = tempfile::tempdir().unwrap().keep();
+        // Kept for the whole test binary, in cargo's scratch folder for integration tests.
+        let dir = tempfile::tempdir_in(env!("CARGO_TARGET_TMPDIR")).unwrap().keep();
         let cfg = dir.join("tiny.toml");
         std::fs::write(
             &cfg,
