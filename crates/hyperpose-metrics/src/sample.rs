@@ -45,9 +45,10 @@
 //! let samples = sample_grid(&grid, &density, 100, &mut rng)?;
 //! assert!(samples.iter().all(|r| geodesic_distance(r, &truth).to_degrees() < 30.0));
 //!
-//! // Coarse to fine, down to level 6 (18.9 M cells) scoring about 17 000 of them.
+//! // Coarse to fine, down to level 6 (18.9 M cells): all 4 608 cells of level 2, then the
+//! // eight children of the 256 best cells of each level, 12 800 rotations in all.
 //! let sparse = coarse_to_fine(&model, &(), &CoarseToFine { level: 6, ..CoarseToFine::default() })?;
-//! assert!(sparse.evaluations() < 20_000);
+//! assert_eq!(sparse.evaluations(), 4608 + 4 * 8 * 256);
 //! let mode = &sparse.top_modes(1, 0.5)?[0];
 //! assert!(geodesic_distance(&mode.rotation, &truth).to_degrees() < 2.0);
 //! let samples = sparse.sample(100, &mut rng);
@@ -309,7 +310,7 @@ pub fn coarse_to_fine<M: DensityModel>(
         let mut covered = 0.0;
         let mut expand = Vec::new();
         for &j in &order {
-            if expand.len() == opts.keep || (opts.mass < 1.0 && covered >= opts.mass * total) {
+            if expand.len() == 8 * opts.keep || (opts.mass < 1.0 && covered >= opts.mass * total) {
                 cells.push(Cell { level, index: frontier[j], logit: logits[j] });
                 continue;
             }

@@ -119,7 +119,7 @@ fn coarse_to_fine_finds_the_full_grids_mode_and_mass() {
     let grid = HopfGrid::new(4).unwrap();
     let full = GridDensity::from_logits(model.logits(&(), &grid.rotations_row_major_f32()).unwrap()).unwrap();
     let sparse = coarse_to_fine(&model, &(), &CoarseToFine { level: 4, keep: 512, ..CoarseToFine::default() }).unwrap();
-    assert!(sparse.evaluations() < grid.len() / 3, "{} of {}", sparse.evaluations(), grid.len());
+    assert_eq!(sparse.evaluations(), 4608 + 2 * 8 * 512, "a level scored, then 512 cells' children twice");
     // Fine cells are the full grid's cells: the same rotations, so the same logits.
     let fine = sparse.fine_cells();
     let offset = fine[0].1 - full.log_density(fine[0].0);

@@ -265,7 +265,13 @@ impl Model {
     /// image a dict with `rotations` `[k, 3, 3]`, `log_density` `[k]`, `probability` `[k]`
     /// (the cell's mass) and `index` `[k]` (grid indices). One dict for one image, a list for a
     /// batch.
-    #[pyo3(signature = (images, k = 5, level = 4, min_separation_deg = 30.0, bbox = None))]
+    ///
+    /// With `fast=True` the modes come from the coarse-to-fine density down to `level` (3 to
+    /// 7: the level-2 grid, then only the children of the 256 most probable cells of each
+    /// level, as `hyperpose predict --fast-level`); `index` is then on the grid of the mode's
+    /// cell's level.
+    #[pyo3(signature = (images, k = 5, level = 4, min_separation_deg = 30.0, bbox = None, fast = false))]
+    #[allow(clippy::too_many_arguments)]
     fn modes<'py>(
         &self,
         py: Python<'py>,
@@ -274,23 +280,32 @@ impl Model {
         level: u32,
         min_separation_deg: f64,
         bbox: Option<&Bound<'py, PyAny>>,
+        fast: bool,
     ) -> PyResult<Bound<'py, PyAny>> {
         if !(min_separation_deg.is_finite() && min_separation_deg >= 0.0) {
             return Err(PyValueError::new_err(format!(
                 "min_separation_deg must be a non-negative angle, got {min_separation_deg}"
             )));
         }
-        let grid = cached_grid(level)?;
+        let grid = if fast { None } else { Some(cached_grid(level)?) };
         let imgs = self::images(images)?;
         let b = boxes(bbox, &imgs)?;
         let crops = self.prepared(&imgs, &b);
+        let c2f = hyperpose_metrics::CoarseToFine { level, ..hyperpose_metrics::CoarseToFine::default() };
         let found = py
             .detach(|| {
                 crops
                     .iter()
                     .zip(&imgs.names)
                     .map(|(c, name)| {
-                        self.predictor.modes(c, grid, k, min_separation_deg).map_err(|e| format!("{name}: {e}"))
+                        match grid {
+                            Some(grid) => self.predictor.modes(c, grid, k, min_separation_deg),
+                            None => self.predictor.coarse_to_fine(c, &c2f).and_then(|d| {
+                                d.top_modes(k, min_separation_deg.to_radians())
+                                    .map_err(|e| hyperpose_model::ModelError::Invalid(e.to_string()))
+                            }),
+                        }
+                        .map_err(|e| format!("{name}: {e}"))
                     })
                     .collect::<Result<Vec<_>, String>>()
             })
@@ -320,6 +335,52 @@ impl Model {
         } else {
             Ok(PyList::new(py, dicts)?.into_any())
         }
+    }
+
+    /// `n` rotations drawn from each image's density over the grid of `level` (a cell by its
+    /// mass, then a uniform rotation inside it: continuous, not grid points), reproducibly from
+    /// `seed`, as `hyperpose predict --samples`: `[n, 3, 3]` float64 for one image,
+    /// `[B, n, 3, 3]` for a batch. With `fast=True` from the coarse-to-fine density down to
+    /// `level` (3 to 7) instead of the whole grid.
+    #[pyo3(signature = (images, n, seed = 0, level = 5, bbox = None, fast = false))]
+    #[allow(clippy::too_many_arguments)]
+    fn sample<'py>(
+        &self,
+        py: Python<'py>,
+        images: &Bound<'py, PyAny>,
+        n: usize,
+        seed: u64,
+        level: u32,
+        bbox: Option<&Bound<'py, PyAny>>,
+        fast: bool,
+    ) -> PyResult<Bound<'py, PyAny>> {
+        let grid = if fast { None } else { Some(cached_grid(level)?) };
+        let imgs = self::images(images)?;
+        let b = boxes(bbox, &imgs)?;
+        let crops = self.prepared(&imgs, &b);
+        let c2f = hyperpose_metrics::CoarseToFine { level, ..hyperpose_metrics::CoarseToFine::default() };
+        let drawn = py
+            .detach(|| {
+                crops
+                    .iter()
+                    .zip(&imgs.names)
+                    .map(|(c, name)| {
+                        match grid {
+                            Some(grid) => self.predictor.sample(c, grid, n, seed),
+                            None => self.predictor.coarse_to_fine(c, &c2f).map(|d| {
+                                let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed);
+                                d.sample(n, &mut rng)
+                            }),
+                        }
+                        .map_err(|e| format!("{name}: {e}"))
+                    })
+                    .collect::<Result<Vec<_>, String>>()
+            })
+            .map_err(PyValueError::new_err)?;
+        let b = drawn.len();
+        let values: Vec<f64> = drawn.iter().flatten().flat_map(so3_grid::to_row_major).collect();
+        let lead: Vec<usize> = if imgs.single { vec![n] } else { vec![b, n] };
+        float_output(py, values, &with_tail(&lead, &[3, 3]), Dtype::F64)
     }
 
     fn __repr__(&self) -> String {

@@ -96,3 +96,26 @@ def test_bad_input_raises_clear_errors(tiny, tmp_path):
         model.predict(np.zeros((20, 20, 3), dtype=np.uint8), level=8)
     with pytest.raises(ValueError, match="is not a rotation"):
         model.log_density(np.zeros((20, 20, 3), dtype=np.uint8), np.ones((2, 3, 3)))
+
+
+def test_samples_are_predicts_and_fast_modes_find_the_grids(tiny, tmp_path):
+    model = hyperpose.Model.load(tiny["run"])
+    image = tiny["data"] / tiny["annotations"][0]["image"]
+    out = tmp_path / "samples.npy"
+    run("predict", "--checkpoint", tiny["run"], "--grid-level", "2", "--samples", "50", "--seed", "9",
+        "--samples-out", out, image)
+    ours = model.sample(str(image), 50, seed=9, level=2)
+    assert ours.shape == (50, 3, 3) and ours.dtype == np.float64
+    np.testing.assert_allclose(ours, np.load(out), atol=1e-12)
+    # Proper rotations, not grid points.
+    np.testing.assert_allclose(np.linalg.det(ours), 1.0, atol=1e-9)
+    grid = hyperpose.grid(2)
+    assert not any(np.allclose(s, grid, atol=1e-9).any() for s in ours[:5])
+    assert model.sample([image, image], 4, level=1).shape == (2, 4, 3, 3)
+    fast = model.sample(str(image), 20, level=4, fast=True)
+    assert fast.shape == (20, 3, 3)
+    full = model.modes(str(image), k=1, level=4)
+    coarse = model.modes(str(image), k=1, level=4, fast=True)
+    assert coarse["index"][0] == full["index"][0]
+    with pytest.raises(ValueError, match="7"):
+        model.modes(str(image), level=8, fast=True)
