@@ -110,7 +110,7 @@ def test_samples_are_predicts_and_fast_modes_find_the_grids(tiny, tmp_path):
     # Proper rotations, not grid points.
     np.testing.assert_allclose(np.linalg.det(ours), 1.0, atol=1e-9)
     grid = hyperpose.grid(2)
-    assert not any(np.allclose(s, grid, atol=1e-9).any() for s in ours[:5])
+    assert not any(np.abs(grid - s).max(axis=(1, 2)).min() < 1e-9 for s in ours[:5])
     assert model.sample([image, image], 4, level=1).shape == (2, 4, 3, 3)
     fast = model.sample(str(image), 20, level=4, fast=True)
     assert fast.shape == (20, 3, 3)
