@@ -44,16 +44,16 @@ fn main() -> Result<(), Box<dyn Error>> {
             }
             for level in [5u32, 6, 7] {
                 let t = Instant::now();
-                let sparse = predictor.coarse_to_fine(&ex.image, &CoarseToFine { level, keep, ..CoarseToFine::default() })?;
+                let sparse =
+                    predictor.coarse_to_fine(&ex.image, &CoarseToFine { level, keep, ..CoarseToFine::default() })?;
                 let seconds = t.elapsed().as_secs_f64();
                 let top = &sparse.top_modes(1, 0.0)?[0];
                 // Level 7 is compared with the finest full grid, level 6.
                 let k = (level.min(6) - 5) as usize;
                 let (density, full_s) = &full[k];
                 let full_top = grids[k].rotation(density.argmax());
-                let missed = (level <= 6).then(|| {
-                    1.0 - sparse.fine_cells().iter().map(|&(c, _)| density.probability(c)).sum::<f64>()
-                });
+                let missed = (level <= 6)
+                    .then(|| 1.0 - sparse.fine_cells().iter().map(|&(c, _)| density.probability(c)).sum::<f64>());
                 let line = json!({
                     "shape": shape.name(), "image": i, "level": level, "keep": keep,
                     "seconds": seconds, "evaluations": sparse.evaluations(),
@@ -78,7 +78,8 @@ fn main() -> Result<(), Box<dyn Error>> {
         };
         let mean = |v: Vec<f64>| v.iter().sum::<f64>() / v.len().max(1) as f64;
         let step = 360.0 / (6u32 << level.min(6)) as f64;
-        let near = of.iter().filter(|l| l["distance_to_full_top_deg"].as_f64().unwrap_or(f64::INFINITY) <= 2.0 * step).count();
+        let near =
+            of.iter().filter(|l| l["distance_to_full_top_deg"].as_f64().unwrap_or(f64::INFINITY) <= 2.0 * step).count();
         println!(
             "{}",
             json!({
