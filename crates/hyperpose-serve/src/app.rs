@@ -195,6 +195,7 @@ pub(crate) struct PredictQuery {
     seed: Option<u64>,
     plot: Option<String>,
     plot_level: Option<u32>,
+    fast_level: Option<u32>,
 }
 
 /// The query of `/v1/density` and `/v1/log_density`.
@@ -296,7 +297,15 @@ async fn predict(
         Some(n) if n > MAX_SAMPLES => return Err(bad(format!("samples={n}: at most {MAX_SAMPLES} per request"))),
         Some(n) => Some((n, q.seed.unwrap_or(0))),
     };
-    let task = Task::Predict(PredictTask { options, plot_level, samples });
+    let fast_level = match q.fast_level {
+        None => None,
+        Some(l) if !(3..=hyperpose_metrics::MAX_FINE_LEVEL).contains(&l) => {
+            return Err(bad(format!("fast_level={l}: coarse to fine goes from level 2 down to a level from 3 to 7")))
+        }
+        Some(_) if plot_level.is_some() => return Err(bad("plot=svg needs the full grid, not fast_level".into())),
+        Some(l) => Some(l),
+    };
+    let task = Task::Predict(PredictTask { options, plot_level, samples, fast_level });
     state
         .within(async {
             let image = state.image(&headers, body, q.bbox.as_deref()).await?;

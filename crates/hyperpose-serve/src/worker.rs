@@ -48,6 +48,8 @@ pub struct PredictTask {
     pub plot_level: Option<u32>,
     /// Draw this many rotations with this seed.
     pub samples: Option<(usize, u64)>,
+    /// Coarse to fine down to this level instead of the job's full grid (`predict --fast-level`).
+    pub fast_level: Option<u32>,
 }
 
 /// What a job computes from its image's features.
@@ -228,6 +230,17 @@ impl Worker {
     }
 
     fn run_job(&mut self, job: &Job, features: &Tensor, i: usize) -> Result<Output, ApiError> {
+        if let Task::Predict(PredictTask { fast_level: Some(level), options, samples, .. }) = &job.task {
+            // `predict --fast-level` on the image alone, so the numbers are its own.
+            let c2f = hyperpose_metrics::CoarseToFine { level: *level, ..hyperpose_metrics::CoarseToFine::default() };
+            let p = self.predictor.predict_coarse_to_fine(&job.image, &c2f, options)?;
+            let mut prediction = ImagePrediction::from_sparse(Path::new(UPLOAD_NAME), &p);
+            if let Some((n, seed)) = samples {
+                let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(*seed);
+                prediction.samples_wxyz = Some(p.density.sample(*n, &mut rng).iter().map(quaternion_wxyz).collect());
+            }
+            return Ok(Output::Predict(Box::new(PredictResponse { prediction, plot_svg: None })));
+        }
         let model = self.predictor.model();
         let prepared = model.prepare(&features.narrow(0, i, 1)?.contiguous()?)?;
         let entry = self.grid(job.level)?;

@@ -273,6 +273,14 @@ fn every_endpoint_answers_with_predicts_numbers() {
     assert_same_prediction(&sampled, &cli, true);
     let other = post(&a, &server.url("/v1/predict?level=2&samples=7&seed=4"), "image/png", &png, &[]).json();
     assert_ne!(other["samples_wxyz"], sampled["samples_wxyz"]);
+    // Coarse to fine: `predict --fast-level`'s modes, entropy and samples.
+    let fast = post(&a, &server.url("/v1/predict?fast_level=6&samples=5&seed=2"), "image/png", &png, &[]).json();
+    assert_eq!(fast["grid_level"], 6);
+    let cli = cli_predict(&img, &["--fast-level", "6", "--samples", "5", "--seed", "2"]);
+    assert_same_prediction(&fast, &cli, true);
+    let refused = post(&a, &server.url("/v1/predict?fast_level=9"), "image/png", &png, &[]);
+    assert_eq!(refused.status, 400);
+    assert!(refused.json()["error"].as_str().unwrap().contains("from 3 to 7"));
 
     // The density as .npy, equal to `predict --density-out`.
     let npy = post(&a, &server.url("/v1/density?level=2"), "image/png", &png, &[]);
