@@ -157,6 +157,17 @@ pub struct SparsePrediction {
     pub num_modes_capped: bool,
 }
 
+/// Refuses a separation of modes that is negative or not a number.
+fn check_separation(opts: &PredictOptions) -> Result<()> {
+    if opts.min_separation_deg.is_finite() && opts.min_separation_deg >= 0.0 {
+        return Ok(());
+    }
+    Err(ModelError::Invalid(format!(
+        "the separation of modes must be a non-negative number of degrees, got {}",
+        opts.min_separation_deg
+    )))
+}
+
 /// A trained model with the configuration it was trained with.
 pub struct Predictor {
     model: Model,
@@ -278,20 +289,29 @@ impl Predictor {
     /// Everything `hyperpose predict` says of one image on `grid`: the density, the refined
     /// mode and its log density, the top separated modes, the entropy and a mode count.
     pub fn predict(&self, image: &image::RgbImage, grid: &HopfGrid, opts: &PredictOptions) -> Result<Prediction> {
-        if !(opts.min_separation_deg.is_finite() && opts.min_separation_deg >= 0.0) {
-            return Err(ModelError::Invalid(format!(
-                "the separation of modes must be a non-negative number of degrees, got {}",
-                opts.min_separation_deg
-            )));
-        }
+        check_separation(opts)?;
         let (prepared, density) = self.on_grid(image, grid)?;
+        self.prediction_from(&prepared, grid, density, opts)
+    }
+
+    /// What [`Predictor::predict`] reports, from an image already prepared and its density on
+    /// `grid` (for callers that make those themselves, such as a server that batches the
+    /// backbone's forward pass).
+    pub fn prediction_from(
+        &self,
+        prepared: &PreparedImage,
+        grid: &HopfGrid,
+        density: GridDensity,
+        opts: &PredictOptions,
+    ) -> Result<Prediction> {
+        check_separation(opts)?;
         let model = ModelDensity(&self.model);
         let start = grid.rotation(density.argmax());
         let mode = match &opts.refine {
             None => start,
-            Some(r) => refine_estimate(&model, &prepared, &start, r).map_err(eval_error)?,
+            Some(r) => refine_estimate(&model, prepared, &start, r).map_err(eval_error)?,
         };
-        let mode_logit = model.logits(&prepared, &[so3_grid::to_row_major_f32(&mode)])?[0];
+        let mode_logit = model.logits(prepared, &[so3_grid::to_row_major_f32(&mode)])?[0];
         let separation = opts.min_separation_deg.to_radians();
         let invalid = |e: hyperpose_metrics::MetricsError| ModelError::Invalid(e.to_string());
         let top = top_modes(grid, &density, opts.top_k, separation, f64::INFINITY).map_err(invalid)?;
@@ -335,12 +355,7 @@ impl Predictor {
         c2f: &CoarseToFine,
         opts: &PredictOptions,
     ) -> Result<SparsePrediction> {
-        if !(opts.min_separation_deg.is_finite() && opts.min_separation_deg >= 0.0) {
-            return Err(ModelError::Invalid(format!(
-                "the separation of modes must be a non-negative number of degrees, got {}",
-                opts.min_separation_deg
-            )));
-        }
+        check_separation(opts)?;
         let prepared = self.prepare(image)?;
         let model = ModelDensity(&self.model);
         let density = coarse_to_fine(&model, &prepared, c2f).map_err(eval_error)?;

@@ -12,10 +12,8 @@ use std::time::{Duration, Instant};
 
 use axum::http::StatusCode;
 use candle_core::Tensor;
-use hyperpose_metrics::{
-    estimate_mode_count, refine_estimate, top_modes, DensityModel, EvalError, GridDensity, ModeCountOptions,
-};
-use hyperpose_model::predict::{ModelDensity, PredictOptions, Prediction, Predictor};
+use hyperpose_metrics::GridDensity;
+use hyperpose_model::predict::{PredictOptions, Predictor};
 use hyperpose_viz::{DistributionPlot, Figure};
 use hyperpose_workflows::predict::{quaternion_wxyz, ImagePrediction};
 use nalgebra::Rotation3;
@@ -249,7 +247,7 @@ impl Worker {
         let density = GridDensity::from_logits(logits).map_err(|e| ApiError::internal(e.to_string()))?;
         match &job.task {
             Task::Predict(t) => {
-                let p = report(model, &prepared, &entry.grid, density, &t.options)?;
+                let p = self.predictor.prediction_from(&prepared, &entry.grid, density, &t.options)?;
                 let plot_svg = match t.plot_level {
                     None => None,
                     Some(level) if level == job.level => Some(plot(&entry.grid, p.density.logits(), &job.image)?),
@@ -301,41 +299,6 @@ pub fn batch_features<'a>(
     Ok(model.features(&model.images_tensor(&buf, n, s, s)?)?)
 }
 
-/// What [`Predictor::predict`] computes, from a prepared image and its density (the same
-/// calls in the same order, so the same numbers).
-fn report(
-    model: &hyperpose_model::Model,
-    prepared: &hyperpose_model::density::PreparedImage,
-    grid: &HopfGrid,
-    density: GridDensity,
-    opts: &PredictOptions,
-) -> Result<Prediction, ApiError> {
-    let md = ModelDensity(model);
-    let start = grid.rotation(density.argmax());
-    let mode = match &opts.refine {
-        None => start,
-        Some(r) => refine_estimate(&md, prepared, &start, r).map_err(|e| match e {
-            EvalError::Model(e) => ApiError::from(e),
-            EvalError::Metrics(e) => ApiError::internal(e.to_string()),
-        })?,
-    };
-    let mode_logit = md.logits(prepared, &[so3_grid::to_row_major_f32(&mode)])?[0];
-    let separation = opts.min_separation_deg.to_radians();
-    let invalid = |e: hyperpose_metrics::MetricsError| ApiError::internal(e.to_string());
-    let top = top_modes(grid, &density, opts.top_k, separation, f64::INFINITY).map_err(invalid)?;
-    let count = ModeCountOptions { min_separation: separation, ..ModeCountOptions::default() };
-    let num_modes = estimate_mode_count(grid, &density, &count).map_err(invalid)?;
-    Ok(Prediction {
-        mode,
-        mode_log_density: density.log_density_of_logit(f64::from(mode_logit)),
-        top_modes: top,
-        entropy: density.entropy(),
-        num_modes,
-        num_modes_capped: num_modes >= count.max_modes,
-        density,
-    })
-}
-
 /// The distribution plot of `logits` on `grid` beside `image`, as `hyperpose predict --plot`
 /// draws it, as SVG.
 fn plot(grid: &HopfGrid, logits: &[f32], image: &image::RgbImage) -> Result<String, ApiError> {
@@ -347,6 +310,7 @@ fn plot(grid: &HopfGrid, logits: &[f32], image: &image::RgbImage) -> Result<Stri
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
+    use hyperpose_model::predict::Prediction;
     use hyperpose_model::train::Trainer;
     use hyperpose_model::{HeadConfig, ModelConfig, TrainConfig};
 
@@ -432,7 +396,7 @@ pub(crate) mod tests {
             images.iter().map(|im| predictor.predict(im, &grid, &options).unwrap()).collect();
         let opts = BatchOptions { batch: 8, wait: Duration::from_millis(200), queue: 16 };
         let (queue, handle) = start(predictor, opts).unwrap();
-        let task = Task::Predict(PredictTask { options, plot_level: None, samples: None });
+        let task = Task::Predict(PredictTask { options, plot_level: None, samples: None, fast_level: None });
         let mut waiting: Vec<_> = images.iter().map(|im| submit(&queue, im.clone(), task.clone())).collect();
         waiting.insert(2, submit(&queue, images[0].clone(), Task::Panic));
         let answers: Vec<_> = waiting.into_iter().map(|rx| rx.blocking_recv().unwrap()).collect();
@@ -472,7 +436,7 @@ pub(crate) mod tests {
         let expected: Vec<Prediction> =
             images.iter().map(|im| predictor.predict(im, &grid, &options).unwrap()).collect();
         let (queue, handle) = start(predictor, BatchOptions { batch: 1, wait: Duration::ZERO, queue: 8 }).unwrap();
-        let task = Task::Predict(PredictTask { options, plot_level: Some(1), samples: None });
+        let task = Task::Predict(PredictTask { options, plot_level: Some(1), samples: None, fast_level: None });
         let waiting: Vec<_> = images.iter().map(|im| submit(&queue, im.clone(), task.clone())).collect();
         for (rx, e) in waiting.into_iter().zip(&expected) {
             let Output::Predict(p) = rx.blocking_recv().unwrap().unwrap() else { panic!("not a prediction") };
