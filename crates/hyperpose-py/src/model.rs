@@ -8,7 +8,7 @@ use numpy::{PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyFileNotFoundError, PyValueError};
 use pyo3::prelude::*;
 use pyo3::types::{PyDict, PyList, PyString, PyTuple};
-use so3_grid::{HopfGrid, Rotation3};
+use so3_grid::Rotation3;
 
 use crate::arrays::{f32_output, float_output, with_tail, Dtype, FloatArray, Rotations};
 use crate::rotations::cached_grid;
@@ -146,21 +146,28 @@ impl Model {
         imgs.images.iter().zip(bbox).map(|(img, b)| self.predictor.preprocess(img, *b)).collect()
     }
 
-    fn grid_densities(
+    /// `f` on each image of `images`, cropped to `bbox` as training crops, without holding the
+    /// GIL; an error names its image. Also says whether one image (not a batch) was given.
+    fn each_image<T: Send>(
         &self,
         py: Python<'_>,
-        crops: &[image::RgbImage],
-        grid: &HopfGrid,
-        names: &[String],
-    ) -> PyResult<Vec<Vec<f32>>> {
-        py.detach(|| {
-            crops
-                .iter()
-                .zip(names)
-                .map(|(c, name)| self.predictor.log_density(c, grid).map_err(|e| format!("{name}: {e}")))
-                .collect::<Result<Vec<_>, String>>()
-        })
-        .map_err(PyValueError::new_err)
+        images: &Bound<'_, PyAny>,
+        bbox: Option<&Bound<'_, PyAny>>,
+        f: impl Fn(&image::RgbImage) -> hyperpose_model::Result<T> + Sync,
+    ) -> PyResult<(Vec<T>, bool)> {
+        let imgs = self::images(images)?;
+        let b = boxes(bbox, &imgs)?;
+        let crops = self.prepared(&imgs, &b);
+        let out = py
+            .detach(|| {
+                crops
+                    .iter()
+                    .zip(&imgs.names)
+                    .map(|(c, name)| f(c).map_err(|e| format!("{name}: {e}")))
+                    .collect::<Result<Vec<_>, String>>()
+            })
+            .map_err(PyValueError::new_err)?;
+        Ok((out, imgs.single))
     }
 }
 
@@ -219,11 +226,8 @@ impl Model {
         bbox: Option<&Bound<'py, PyAny>>,
     ) -> PyResult<Bound<'py, PyAny>> {
         let grid = cached_grid(level)?;
-        let imgs = self::images(images)?;
-        let b = boxes(bbox, &imgs)?;
-        let crops = self.prepared(&imgs, &b);
-        let rows = self.grid_densities(py, &crops, grid, &imgs.names)?;
-        rows_output(py, rows, imgs.single)
+        let (rows, single) = self.each_image(py, images, bbox, |c| self.predictor.log_density(c, grid))?;
+        rows_output(py, rows, single)
     }
 
     /// Log densities at any `rotations` (`[M, 3, 3]`, the same for every image), normalised
@@ -245,19 +249,8 @@ impl Model {
             return Err(PyValueError::new_err(format!("rotations: expected [M, 3, 3], got {:?}", array.shape())));
         }
         let rs: Vec<Rotation3<f64>> = r.to_vec();
-        let imgs = self::images(images)?;
-        let b = boxes(bbox, &imgs)?;
-        let crops = self.prepared(&imgs, &b);
-        let rows = py
-            .detach(|| {
-                crops
-                    .iter()
-                    .zip(&imgs.names)
-                    .map(|(c, name)| self.predictor.log_density_at(c, &rs, grid).map_err(|e| format!("{name}: {e}")))
-                    .collect::<Result<Vec<_>, String>>()
-            })
-            .map_err(PyValueError::new_err)?;
-        rows_output(py, rows, imgs.single)
+        let (rows, single) = self.each_image(py, images, bbox, |c| self.predictor.log_density_at(c, &rs, grid))?;
+        rows_output(py, rows, single)
     }
 
     /// The `k` most probable grid cells of `level` that are more than `min_separation_deg`
@@ -288,28 +281,14 @@ impl Model {
             )));
         }
         let grid = if fast { None } else { Some(cached_grid(level)?) };
-        let imgs = self::images(images)?;
-        let b = boxes(bbox, &imgs)?;
-        let crops = self.prepared(&imgs, &b);
         let c2f = hyperpose_metrics::CoarseToFine { level, ..hyperpose_metrics::CoarseToFine::default() };
-        let found = py
-            .detach(|| {
-                crops
-                    .iter()
-                    .zip(&imgs.names)
-                    .map(|(c, name)| {
-                        match grid {
-                            Some(grid) => self.predictor.modes(c, grid, k, min_separation_deg),
-                            None => self.predictor.coarse_to_fine(c, &c2f).and_then(|d| {
-                                d.top_modes(k, min_separation_deg.to_radians())
-                                    .map_err(|e| hyperpose_model::ModelError::Invalid(e.to_string()))
-                            }),
-                        }
-                        .map_err(|e| format!("{name}: {e}"))
-                    })
-                    .collect::<Result<Vec<_>, String>>()
-            })
-            .map_err(PyValueError::new_err)?;
+        let (found, single) = self.each_image(py, images, bbox, |c| match grid {
+            Some(grid) => self.predictor.modes(c, grid, k, min_separation_deg),
+            None => self.predictor.coarse_to_fine(c, &c2f).and_then(|d| {
+                d.top_modes(k, min_separation_deg.to_radians())
+                    .map_err(|e| hyperpose_model::ModelError::Invalid(e.to_string()))
+            }),
+        })?;
         let dicts = found
             .into_iter()
             .map(|modes| {
@@ -330,7 +309,7 @@ impl Model {
                 Ok(d.into_any())
             })
             .collect::<PyResult<Vec<_>>>()?;
-        if imgs.single {
+        if single {
             Ok(dicts.into_iter().next().expect("one image"))
         } else {
             Ok(PyList::new(py, dicts)?.into_any())
@@ -355,31 +334,17 @@ impl Model {
         fast: bool,
     ) -> PyResult<Bound<'py, PyAny>> {
         let grid = if fast { None } else { Some(cached_grid(level)?) };
-        let imgs = self::images(images)?;
-        let b = boxes(bbox, &imgs)?;
-        let crops = self.prepared(&imgs, &b);
         let c2f = hyperpose_metrics::CoarseToFine { level, ..hyperpose_metrics::CoarseToFine::default() };
-        let drawn = py
-            .detach(|| {
-                crops
-                    .iter()
-                    .zip(&imgs.names)
-                    .map(|(c, name)| {
-                        match grid {
-                            Some(grid) => self.predictor.sample(c, grid, n, seed),
-                            None => self.predictor.coarse_to_fine(c, &c2f).map(|d| {
-                                let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed);
-                                d.sample(n, &mut rng)
-                            }),
-                        }
-                        .map_err(|e| format!("{name}: {e}"))
-                    })
-                    .collect::<Result<Vec<_>, String>>()
-            })
-            .map_err(PyValueError::new_err)?;
+        let (drawn, single) = self.each_image(py, images, bbox, |c| match grid {
+            Some(grid) => self.predictor.sample(c, grid, n, seed),
+            None => self.predictor.coarse_to_fine(c, &c2f).map(|d| {
+                let mut rng = <rand_chacha::ChaCha8Rng as rand::SeedableRng>::seed_from_u64(seed);
+                d.sample(n, &mut rng)
+            }),
+        })?;
         let b = drawn.len();
         let values: Vec<f64> = drawn.iter().flatten().flat_map(so3_grid::to_row_major).collect();
-        let lead: Vec<usize> = if imgs.single { vec![n] } else { vec![b, n] };
+        let lead: Vec<usize> = if single { vec![n] } else { vec![b, n] };
         float_output(py, values, &with_tail(&lead, &[3, 3]), Dtype::F64)
     }
 
