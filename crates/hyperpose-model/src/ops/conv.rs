@@ -1,6 +1,6 @@
 //! 2-D convolution (NCHW input, OIHW weight, square kernel, no bias, no dilation or groups)
-//! by im2col + `gemm` or by direct kernels, with a hand-written backward pass, in one of
-//! three layouts ([`ConvLayout`]).
+//! by im2col + `gemm` or by direct kernels, with a hand-written backward pass: per image,
+//! batched, direct or small-plane ([`ConvLayout`]; `Auto` picks one of the four by shape).
 //!
 //! **Per image**, for layers with many output pixels per image (the stem and the first two
 //! stages of a ResNet at 64² input): each image's column matrix `[Cin·K·K, Ho·Wo]` is built

@@ -1,6 +1,7 @@
-//! AVX2 kernels for a 3×3, stride-1, padding-1 convolution of one f32 image whose rows are a
-//! multiple of 8 pixels wide: ResNet-18's first two stages at 64² input (16² and 8² planes),
-//! the convolutions that go image by image (`ops::conv`).
+//! AVX2 kernels for a convolution of one f32 image at stride 1 or 2 whose output rows are a
+//! multiple of 8 pixels wide ([`Window::fits`]): ResNet-18's 3×3 convolutions of the first two
+//! stages at 64² input (16² and 8² planes) and its 7×7 stride-2 stem, the convolutions that go
+//! image by image (`ops::conv`). The input gradient runs at stride 1 with "same" padding only.
 //!
 //! im2col + `gemm` writes every input value nine times into a column matrix and `gemm` then
 //! copies that matrix once more into its packed panels. These kernels read the input where it
