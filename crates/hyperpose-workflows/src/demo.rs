@@ -88,11 +88,35 @@ pub const TUNED_CONFIG: &str = include_str!("../../../configs/symsol1-lite-cpu.t
 /// Where [`TUNED_CONFIG`] lives in the repository, for messages and the report.
 pub const TUNED_CONFIG_PATH: &str = "configs/symsol1-lite-cpu.toml";
 
-/// What a 30-minute `bench quality` run of the tuned recipe reaches (level-4 average log
-/// likelihood on the benchmark's 50 test renders per shape, seeds 0, 1 and 2, on a 2-core
-/// AVX2 host: docs/results/exp-w16-lr5e-4-test-l4-30min-s{1,2}.json and -s0-run3.json,
-/// docs/results.md).
-const TUNED_30_MIN: &str = "4.90, 5.28 and 5.25 on seeds 0, 1 and 2 (2 cores with AVX2)";
+/// The tuned recipe's 30-minute runs on the test split (seed, `hyperpose eval`'s JSON of the run,
+/// as docs/results.md's table quotes them, experiments #107, #104 and #105): the demo's report
+/// reads what 30 minutes reach from these files, not from a copy of their figures.
+const TUNED_30_MIN_RUNS: [(u64, &str); 3] = [
+    (0, include_str!("../../../docs/results/exp-w16-lr5e-4-test-l4-30min-s0-run3.json")),
+    (1, include_str!("../../../docs/results/exp-w16-lr5e-4-test-l4-30min-s1.json")),
+    (2, include_str!("../../../docs/results/exp-w16-lr5e-4-test-l4-30min-s2.json")),
+];
+
+/// The host those runs were measured on.
+const TUNED_30_MIN_HOST: &str = "2 cores with AVX2";
+
+/// What 30 minutes of the tuned recipe reach, from [`TUNED_30_MIN_RUNS`]: "4.90, 5.28 and 5.25 on
+/// seeds 0, 1 and 2 (2 cores with AVX2)".
+fn tuned_30_min() -> String {
+    let mean = |json: &str| -> Option<f64> {
+        serde_json::from_str::<serde_json::Value>(json).ok()?["mean"]["log_likelihood"].as_f64()
+    };
+    let figures: Vec<String> =
+        TUNED_30_MIN_RUNS.iter().map(|(_, json)| mean(json).map_or("?".into(), |m| format!("{m:.2}"))).collect();
+    let seeds: Vec<String> = TUNED_30_MIN_RUNS.iter().map(|(seed, _)| seed.to_string()).collect();
+    format!(
+        "{} and {} on seeds {} and {} ({TUNED_30_MIN_HOST})",
+        figures[..figures.len() - 1].join(", "),
+        figures[figures.len() - 1],
+        seeds[..seeds.len() - 1].join(", "),
+        seeds[seeds.len() - 1]
+    )
+}
 
 /// The demo's training configuration: the tuned recipe or `path`, for SYMSOL I rendered on
 /// the fly at `size`² from `seed`.
@@ -341,7 +365,8 @@ fn report_markdown(r: &ReportInputs) -> String {
             s,
             "\nThis is the tuned CPU recipe of the SYMSOL I-lite benchmark; 30 minutes of it on 4000 pre-rendered \
              images per shape (`hyperpose bench quality --heads hyper --config {TUNED_CONFIG_PATH} --minutes 30`) \
-             reach an average of {TUNED_30_MIN} (docs/results.md)."
+             reach an average of {} (docs/results.md).",
+            tuned_30_min()
         );
     }
     let _ = writeln!(
@@ -382,6 +407,16 @@ fn report_markdown(r: &ReportInputs) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn the_thirty_minute_line_comes_from_the_runs_files() {
+        // docs/results.md quotes these three figures; the report reads them from the runs' JSON.
+        assert_eq!(tuned_30_min(), "4.90, 5.28 and 5.25 on seeds 0, 1 and 2 (2 cores with AVX2)");
+        for (seed, json) in TUNED_30_MIN_RUNS {
+            let v: serde_json::Value = serde_json::from_str(json).unwrap();
+            assert_eq!((v["split"].as_str(), v["grid_level"].as_u64()), (Some("test"), Some(4)), "seed {seed}");
+        }
+    }
 
     #[test]
     fn refuses_to_overwrite_without_force() {
