@@ -41,6 +41,7 @@ pub mod bop;
 pub mod error;
 pub mod example;
 pub mod folder;
+pub mod image_file;
 pub mod loader;
 pub mod npy;
 pub mod objects;

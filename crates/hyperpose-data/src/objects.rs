@@ -77,7 +77,7 @@ impl ObjectInstance {
     /// The instance's image as the model sees it: decoded, cropped to the enlarged box (when it
     /// has one) and resized to `size`×`size`, exactly as the training loader does.
     pub fn load(&self, size: u32) -> Result<image::RgbImage, DataError> {
-        let img = crate::pascal3d::load_image(&self.image)?;
+        let img = crate::image_file::load_image(&self.image)?;
         Ok(fit_image(&img, self.bbox, size))
     }
 }

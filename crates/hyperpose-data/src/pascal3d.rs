@@ -20,6 +20,7 @@ use nalgebra::{Rotation3, Vector3};
 use serde_json::{json, Value};
 
 use crate::error::{DataError, Location};
+pub use crate::image_file::{load_image, load_stored_image};
 use crate::Split;
 
 /// The 12 Pascal3D+ classes, in label order.
@@ -753,22 +754,6 @@ pub fn count_classes(root: &Path, split: Split, classes: &[String]) -> Result<BT
 /// turning the 1-based inclusive pixels into pixel edges).
 pub fn crop(image: &image::RgbImage, bbox: [f64; 4], size: u32) -> image::RgbImage {
     crate::objects::crop_box(image, [bbox[0] - 1.0, bbox[1] - 1.0, bbox[2], bbox[3]], CROP_SCALE, size)
-}
-
-/// Load an image file as RGB8, upright by its EXIF orientation ([`crate::symsol::decode_image`]),
-/// naming the file if it does not decode.
-pub fn load_image(path: &Path) -> Result<image::RgbImage, DataError> {
-    let bytes = fs::read(path).map_err(|e| DataError::io(path, e))?;
-    crate::symsol::decode_image(&bytes, &Location::file(path))
-}
-
-/// Load an image file as RGB8 in the pixel order it stores, ignoring any EXIF orientation
-/// ([`crate::symsol::decode_image_as_stored`]): the frame of Pascal3D+'s annotations, which
-/// were made on MATLAB's `imread` (as IPDF reads them with TensorFlow's `decode_jpeg`), so a box
-/// and viewpoint fit the stored pixels even where a camera tagged the photo as turned.
-pub fn load_stored_image(path: &Path) -> Result<image::RgbImage, DataError> {
-    let bytes = fs::read(path).map_err(|e| DataError::io(path, e))?;
-    crate::symsol::decode_image_as_stored(&bytes, &Location::file(path))
 }
 
 /// The crop of an annotated object at `size`, from the image as stored ([`load_stored_image`]).
