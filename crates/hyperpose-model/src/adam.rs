@@ -30,6 +30,7 @@ use candle_core::{CpuStorage, DType, Device, InplaceOp1, Layout, Result as CResu
 use rayon::prelude::*;
 
 use crate::error::{ModelError, Result};
+use crate::ops::adam_update::AdamCoeffs;
 use crate::ops::outer::OuterGrad;
 
 /// Adam's hyper-parameters.
@@ -69,62 +70,6 @@ struct FusedStep<'a> {
     m: RefCell<&'a mut [f32]>,
     v: RefCell<&'a mut [f32]>,
     c: AdamCoeffs,
-}
-
-/// Adam's coefficients for one parameter and step: `p -= step·m / (√v / bc2_sqrt + eps)` with `step` = lr / (1 − β₁ᵗ).
-#[derive(Debug, Clone, Copy)]
-pub(crate) struct AdamCoeffs {
-    pub(crate) beta1: f32,
-    pub(crate) beta2: f32,
-    pub(crate) eps: f32,
-    pub(crate) step: f32,
-    pub(crate) bc2_sqrt: f32,
-    /// The gradient's scale (clipping).
-    pub(crate) gscale: f32,
-}
-
-impl AdamCoeffs {
-    /// One element's update with gradient `g`, each product and sum rounded on its own (Rust
-    /// does not contract them into fused multiply-adds), so that the eight-lane build of
-    /// [`AdamCoeffs::update_slice`] gives the same bits.
-    #[inline(always)]
-    pub(crate) fn update(&self, p: &mut f32, m: &mut f32, v: &mut f32, g: f32) {
-        let gi = g * self.gscale;
-        let mi = self.beta1 * *m + (1.0 - self.beta1) * gi;
-        let vi = self.beta2 * *v + (1.0 - self.beta2) * gi * gi;
-        *m = mi;
-        *v = vi;
-        *p -= self.step * mi / (vi.sqrt() / self.bc2_sqrt + self.eps);
-    }
-
-    /// [`AdamCoeffs::update`] on every element of `p`, `m`, `v` with gradients `g` (equal
-    /// lengths), on eight lanes where the CPU has AVX2: the same roundings (each operation is
-    /// IEEE-exact on either width), half the square roots and divisions of the baseline's four
-    /// lanes, which bounded the update of the hyper-layer once its gradient no longer came
-    /// from memory (`ops::outer`).
-    pub(crate) fn update_slice(&self, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if crate::simd::avx2() {
-            // SAFETY: AVX2 was detected just above.
-            return unsafe { self.update_slice_avx2(p, m, v, g) };
-        }
-        self.update_slice_plain(p, m, v, g)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn update_slice_avx2(&self, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
-        self.update_slice_plain(p, m, v, g)
-    }
-
-    #[inline(always)]
-    fn update_slice_plain(&self, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
-        let n = p.len();
-        let (m, v, g) = (&mut m[..n], &mut v[..n], &g[..n]);
-        for i in 0..n {
-            self.update(&mut p[i], &mut m[i], &mut v[i], g[i]);
-        }
-    }
 }
 
 const CHUNK: usize = 1 << 14;

@@ -19,6 +19,7 @@ use candle_core::{CpuStorage, DType, Device, Layout, Tensor, WithDType};
 
 use crate::config::Kernels;
 
+pub(crate) mod adam_update;
 pub mod bn;
 pub mod conv;
 pub mod dense;

@@ -21,7 +21,7 @@ use std::sync::{Arc, Mutex};
 use candle_core::TensorId;
 use rayon::prelude::*;
 
-use crate::adam::AdamCoeffs;
+use super::adam_update::AdamCoeffs;
 
 /// `∂w = dyᵀ·x` for a weight `[n×f]`, as `x [nb×f]` and `dy [nb×n]` (f32, row-major).
 #[derive(Debug, Clone, PartialEq)]
