@@ -147,3 +147,11 @@ pub fn render(scene: &Scene) -> RgbaImage {
     let data = pm.take_demultiplied();
     RgbaImage::from_raw(w, h, data).expect("tiny-skia pixmaps are width·height·4 bytes")
 }
+
+// Here rather than in `scene`, so that the scene knows nothing of its back ends.
+impl Scene {
+    /// Rasterises the scene (anti-aliased) into an RGBA image.
+    pub fn render(&self) -> image::RgbaImage {
+        render(self)
+    }
+}

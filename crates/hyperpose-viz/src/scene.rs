@@ -243,15 +243,3 @@ pub fn snap_text_px(px: f32) -> f32 {
 pub fn text_width(text: &str, px: f32) -> f32 {
     text.chars().count() as f32 * px
 }
-
-impl Scene {
-    /// Rasterises the scene (anti-aliased) into an RGBA image.
-    pub fn render(&self) -> image::RgbaImage {
-        crate::raster::render(self)
-    }
-
-    /// The scene as an SVG document.
-    pub fn to_svg(&self) -> String {
-        crate::svg::to_svg(self)
-    }
-}

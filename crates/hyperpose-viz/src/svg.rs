@@ -179,3 +179,11 @@ pub fn to_svg(scene: &Scene) -> String {
     out.push_str("</svg>\n");
     out
 }
+
+// Here rather than in `scene`, so that the scene knows nothing of its back ends.
+impl Scene {
+    /// The scene as an SVG document.
+    pub fn to_svg(&self) -> String {
+        to_svg(self)
+    }
+}
