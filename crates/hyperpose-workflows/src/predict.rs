@@ -169,31 +169,37 @@ pub fn quaternion_wxyz(r: &Rotation3<f64>) -> [f64; 4] {
 impl ImagePrediction {
     /// The report of `prediction` for the image at `path`.
     pub fn new(path: &Path, grid_level: u32, p: &Prediction) -> ImagePrediction {
-        ImagePrediction {
-            image: path.display().to_string(),
-            grid_level,
-            mode: ModeOut::new(&p.mode, p.mode_log_density),
-            top_modes: p.top_modes.iter().map(|m| ModeOut::new(&m.rotation, m.log_density)).collect(),
-            entropy: p.entropy,
-            num_modes: p.num_modes,
-            num_modes_capped: p.num_modes_capped,
-            samples_wxyz: None,
-            evaluations: None,
-        }
+        let modes = (&p.mode, p.mode_log_density, &p.top_modes[..]);
+        ImagePrediction::of(path, grid_level, modes, p.entropy, (p.num_modes, p.num_modes_capped), None)
     }
 
     /// The report of a coarse-to-fine `prediction` down to its density's level.
     pub fn from_sparse(path: &Path, p: &SparsePrediction) -> ImagePrediction {
+        let modes = (&p.mode, p.mode_log_density, &p.top_modes[..]);
+        let count = (p.num_modes, p.num_modes_capped);
+        ImagePrediction::of(path, p.density.level(), modes, p.entropy, count, Some(p.density.evaluations()))
+    }
+
+    /// The fields both kinds of prediction share: the mode with its log density and the top
+    /// modes, the entropy, the mode count and whether it was capped.
+    fn of(
+        path: &Path,
+        grid_level: u32,
+        (mode, mode_log_density, top): (&Rotation3<f64>, f64, &[hyperpose_metrics::Mode]),
+        entropy: f64,
+        (num_modes, num_modes_capped): (usize, bool),
+        evaluations: Option<usize>,
+    ) -> ImagePrediction {
         ImagePrediction {
             image: path.display().to_string(),
-            grid_level: p.density.level(),
-            mode: ModeOut::new(&p.mode, p.mode_log_density),
-            top_modes: p.top_modes.iter().map(|m| ModeOut::new(&m.rotation, m.log_density)).collect(),
-            entropy: p.entropy,
-            num_modes: p.num_modes,
-            num_modes_capped: p.num_modes_capped,
+            grid_level,
+            mode: ModeOut::new(mode, mode_log_density),
+            top_modes: top.iter().map(|m| ModeOut::new(&m.rotation, m.log_density)).collect(),
+            entropy,
+            num_modes,
+            num_modes_capped,
             samples_wxyz: None,
-            evaluations: Some(p.density.evaluations()),
+            evaluations,
         }
     }
 }
