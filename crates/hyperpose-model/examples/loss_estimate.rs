@@ -11,7 +11,7 @@
 mod common;
 
 use hyperpose_data::{symsol, Shape};
-use hyperpose_model::{density::logsumexp, predict::image_tensor, train::make_queries};
+use hyperpose_model::{density::logsumexp, predict::image_tensor, queries::make_queries};
 use so3_grid::HopfGrid;
 use std::error::Error;
 

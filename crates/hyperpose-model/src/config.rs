@@ -9,6 +9,8 @@ use std::path::{Path, PathBuf};
 use hyperpose_data::augment::{InPlaneRotation, Mirror};
 use serde::{Deserialize, Serialize};
 
+pub use hyperpose_kernels::Kernels;
+
 use crate::embedding::EmbeddingConfig;
 use crate::error::{ModelError, Result};
 use crate::head::HeadConfig;
@@ -34,7 +36,7 @@ pub struct ModelConfig {
     /// without it every generated weight is a sum of `F` positive terms and one Adam step on
     /// the hyper-layer moves it about `F` times further than a centred input would. Off by
     /// default: on SYMSOL-lite it cost 0.47 of log likelihood at 1000 iterations
-    /// (docs/results.md, experiment #25), and checkpoints without it stay loadable.
+    /// (docs/experiments.md, #25), and checkpoints without it stay loadable.
     pub feature_norm: bool,
     /// The head.
     pub head: HeadConfig,
@@ -52,7 +54,7 @@ pub struct ModelConfig {
 /// f32 is what every published number uses. f64 runs the same code — the fused kernels and
 /// candle's ops alike — in double precision: rounding then stays near 1e-16, so two
 /// implementations of the network can be compared over a whole training run to rounding
-/// level (`tests/equivalence.rs`), which f32 cannot show. It is 2–3× slower (ResNet-18 on
+/// level (hyperpose-train's `tests/equivalence.rs`), which f32 cannot show. It is 2–3× slower (ResNet-18 on
 /// 32² images, batch 4: 0.82 against ≈ 0.3 s per step) and takes twice the memory.
 /// Evaluation on grids (densities, metrics, plots) always runs in f32.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
@@ -73,18 +75,6 @@ impl Precision {
             Precision::F64 => candle_core::DType::F64,
         }
     }
-}
-
-/// The implementation of the network's layers.
-#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
-#[serde(rename_all = "lowercase")]
-pub enum Kernels {
-    /// HyperPose's fused CPU kernels (candle custom ops with hand-written backward passes)
-    /// where they apply — f32 or f64 on the CPU — and candle's ops elsewhere (e.g. CUDA).
-    #[default]
-    Fused,
-    /// candle's own ops everywhere (the reference path).
-    Candle,
 }
 
 impl Default for ModelConfig {
@@ -114,8 +104,8 @@ pub enum QueryMode {
     /// drawn in Klein groups `{R, diag(1,−1,−1)R, diag(−1,1,−1)R, diag(−1,−1,1)R}`: each
     /// query is still uniform, the four of a group lie a half-turn apart, and with a
     /// positional or Wigner-D embedding the generated MLP's first layer is computed once per group, a
-    /// quarter of its multiply-adds ([`crate::ops::klein`]). The ground truth and up to three
-    /// more queries stand alone ([`crate::train::make_klein_queries`]).
+    /// quarter of its multiply-adds ([`hyperpose_kernels::klein`]). The ground truth and up to three
+    /// more queries stand alone ([`crate::queries::make_klein_queries`]).
     Klein,
 }
 
@@ -189,7 +179,7 @@ pub struct TrainConfig {
     /// 1 (the default, as in the paper) trains everything alike. Why a knob: a generated
     /// weight is a sum over the F image features, so one Adam step, which moves every
     /// hyper-layer weight by about `lr`, moves a generated weight by up to `F · lr`
-    /// (docs/results.md, experiments #14 and #16).
+    /// (docs/experiments.md, #14 and #16).
     pub head_lr_scale: f64,
     /// SYMSOL shapes drawn more often than the others: each training example of a shape
     /// named here appears this many times per epoch (TOML: `[shape_repeats]` with

@@ -106,7 +106,7 @@ impl PreparedImage {
 fn epilogue(hid: &[f32], b1: &[f32], w2: &[f32], b2: f32, out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if crate::simd::avx2_fma() {
+        if hyperpose_kernels::simd::avx2_fma() {
             // SAFETY: the CPU supports AVX2 and FMA, checked just above.
             return unsafe { epilogue_avx2(hid, b1, w2, b2, out) };
         }
@@ -277,7 +277,7 @@ impl PixelCtx<'_> {
     fn pixel(&self, p: usize, bufs: &mut PixelBufs, out: &mut [f32]) {
         #[cfg(target_arch = "x86_64")]
         {
-            if crate::simd::avx2_fma() {
+            if hyperpose_kernels::simd::avx2_fma() {
                 // SAFETY: the CPU supports AVX2 and FMA, checked just above.
                 return unsafe { self.pixel_avx2(p, bufs, out) };
             }
@@ -337,7 +337,7 @@ impl PixelCtx<'_> {
 /// Seconds of the per-pixel grid kernel and of the sign-orbit kernel (interleaved runs, so
 /// that both see the same machine load) for one random 72→256→1 MLP with the paper's
 /// positional encoding on the grid of `level`; grid rotations are made outside the timing.
-/// For `cargo bench -p hyperpose-model --bench model` (`HYPERPOSE_BENCH=density-kernels`).
+/// For `cargo bench -p hyperpose-train --bench step_and_density` (`HYPERPOSE_BENCH=density-kernels`).
 pub fn compare_grid_kernels(level: u32, runs: usize) -> Result<[Vec<f64>; 2], so3_grid::GridError> {
     use rand::{Rng, SeedableRng};
     let grid = so3_grid::HopfGrid::new(level)?;
@@ -581,7 +581,7 @@ impl OrbitCtx<'_> {
     fn orbit(&self, orbit: &Orbit, bufs: &mut OrbitBufs) {
         #[cfg(target_arch = "x86_64")]
         {
-            if crate::simd::avx2_fma() {
+            if hyperpose_kernels::simd::avx2_fma() {
                 // SAFETY: the CPU supports AVX2 and FMA, checked just above.
                 return unsafe { self.orbit_avx2(orbit, bufs) };
             }
@@ -699,7 +699,7 @@ fn orbit_epilogue(prods: [&[f32]; 4], bias: &[f32], w2: &[f32], b2: f32) -> RowL
     assert!(prods.iter().all(|p| p.len() == w2.len()) && bias.len() == 4 * w2.len(), "epilogue shapes");
     #[cfg(target_arch = "x86_64")]
     {
-        if crate::simd::avx2_fma() {
+        if hyperpose_kernels::simd::avx2_fma() {
             // SAFETY: the CPU supports AVX2 and FMA (checked just above); the shapes are
             // checked by the assertion.
             return unsafe { orbit_epilogue_avx2(prods, bias, w2, b2) };

@@ -10,8 +10,8 @@ use so3_fourier::{
 };
 
 use crate::error::{ModelError, Result};
-use crate::ops::klein::FeatureClass;
 use crate::params::{Init, ParamStore};
+use hyperpose_kernels::klein::FeatureClass;
 
 /// Which positional-encoding form.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
@@ -244,7 +244,7 @@ impl Embedding {
     }
 
     /// How each feature changes when two rows of the rotation change sign (the Klein groups of
-    /// [`crate::ops::klein`]). A positional encoding's cosines are even and its sines odd in
+    /// [`hyperpose_kernels::klein`]). A positional encoding's cosines are even and its sines odd in
     /// their entry's row. Other fixed embeddings are probed ([`probed_klein_classes`]): real
     /// Wigner-D features, and concatenations of them with positional ones, have a sign per
     /// half-turn too (`D(hR) = D(h) D(R)`, `D(h)` diagonal with entries ±1 in the real basis).
@@ -294,7 +294,7 @@ const KLEIN_PROBES: usize = 16;
 /// A feature near zero on a probe says nothing there; one near zero on all of them counts as
 /// even (the classes only have to reproduce the values).
 pub fn probed_klein_classes(e: &dyn RotationEmbedding) -> Option<Vec<FeatureClass>> {
-    use crate::ops::klein::{klein_turn, KLEIN};
+    use hyperpose_kernels::klein::{klein_turn, KLEIN};
     // Negating a row is exact in floating point, and the positional and Wigner-D features
     // follow it exactly (sines are odd, the recursion's products keep their signs); the
     // tolerance only bounds how far the Klein path may stray from the one-by-one values.
@@ -420,7 +420,7 @@ const POS_BLOCK: usize = 64;
 fn positional_chunk(freqs: &[f32], sin_first: bool, rotations: &[[f32; 9]], out: &mut [f32]) {
     #[cfg(target_arch = "x86_64")]
     {
-        if crate::simd::avx2_fma() {
+        if hyperpose_kernels::simd::avx2_fma() {
             // SAFETY: the CPU supports AVX2 and FMA, checked just above.
             return unsafe { positional_chunk_avx2(freqs, sin_first, rotations, out) };
         }
@@ -493,7 +493,7 @@ mod tests {
 
     #[test]
     fn klein_classes_say_how_features_change_when_rows_change_sign() {
-        use crate::ops::klein::{klein_turn, KLEIN};
+        use hyperpose_kernels::klein::{klein_turn, KLEIN};
         let rots: Vec<[f32; 9]> = so3_grid::uniform_rotations(9, 50).iter().map(so3_grid::to_row_major_f32).collect();
         let concat = || {
             let parts: Vec<Box<dyn RotationEmbedding>> =

@@ -27,8 +27,8 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Kernels;
 use crate::error::Result;
-use crate::ops::outer::DeferredGrad;
 use crate::params::{Init, ParamStore};
+use hyperpose_kernels::deferred_grad::DeferredGrad;
 
 /// Which head, and its sizes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
@@ -114,12 +114,12 @@ impl Linear {
     }
 
     /// [`Linear::forward_k`], leaving the weight's gradient in `slot` where the fused op runs
-    /// ([`crate::ops::mlp::linear_deferred`]).
+    /// ([`hyperpose_kernels::mlp::linear_deferred`]).
     fn forward_deferred(&self, x: &Tensor, kernels: Kernels, slot: Option<&DeferredGrad>) -> CResult<Tensor> {
-        if x.rank() == 2 && crate::ops::fused(kernels, x) && crate::ops::fused(kernels, &self.weight) {
+        if x.rank() == 2 && hyperpose_kernels::fused(kernels, x) && hyperpose_kernels::fused(kernels, &self.weight) {
             return match slot {
-                Some(slot) => crate::ops::mlp::linear_deferred(x, &self.weight, &self.bias, slot),
-                None => crate::ops::mlp::linear(x, &self.weight, &self.bias),
+                Some(slot) => hyperpose_kernels::mlp::linear_deferred(x, &self.weight, &self.bias, slot),
+                None => hyperpose_kernels::mlp::linear(x, &self.weight, &self.bias),
             };
         }
         self.forward(x)
@@ -146,36 +146,36 @@ impl GeneratedMlp {
         h.matmul(&self.w2.unsqueeze(2)?)?.squeeze(2)?.broadcast_add(&self.b2)
     }
 
-    /// [`GeneratedMlp::logits`] with the fused CPU op ([`crate::ops::mlp`]) where `kernels`
+    /// [`GeneratedMlp::logits`] with the fused CPU op ([`hyperpose_kernels::mlp`]) where `kernels`
     /// allows it for `emb` (a learned embedding gets its gradient from the op too); candle's
     /// ops otherwise.
     pub fn logits_with(&self, emb: &Tensor, kernels: Kernels) -> CResult<Tensor> {
-        if crate::ops::fused(kernels, emb) && crate::ops::fused(kernels, &self.w1) {
-            return crate::ops::mlp::generated_mlp_logits(&self.w1, &self.rest()?, emb);
+        if hyperpose_kernels::fused(kernels, emb) && hyperpose_kernels::fused(kernels, &self.w1) {
+            return hyperpose_kernels::mlp::generated_mlp_logits(&self.w1, &self.rest()?, emb);
         }
         self.logits(emb)
     }
 
     /// Logits `[B, 4G + P]` of the Klein groups of `groups [B, G, E]` (the queries
-    /// `diag(KLEIN[k])·R_g` in the order of [`crate::ops::klein::klein_mlp_logits`]) followed by
+    /// `diag(KLEIN[k])·R_g` in the order of [`hyperpose_kernels::klein::klein_mlp_logits`]) followed by
     /// the queries `plain [B, P, E]`, with the fused CPU ops (an error where `kernels` does not
     /// allow them: the caller embeds the groups' queries one by one instead).
     pub fn logits_klein(
         &self,
         groups: &Tensor,
-        classes: &[crate::ops::klein::FeatureClass],
+        classes: &[hyperpose_kernels::klein::FeatureClass],
         plain: &Tensor,
         kernels: Kernels,
     ) -> CResult<Tensor> {
-        if ![groups, plain, &self.w1].iter().all(|t| crate::ops::fused(kernels, t)) {
+        if ![groups, plain, &self.w1].iter().all(|t| hyperpose_kernels::fused(kernels, t)) {
             candle_core::bail!("Klein queries need the fused CPU ops (f32 or f64 on the CPU)");
         }
         let rest = self.rest()?;
-        let structured = crate::ops::klein::klein_mlp_logits(&self.w1, &rest, groups, classes)?;
+        let structured = hyperpose_kernels::klein::klein_mlp_logits(&self.w1, &rest, groups, classes)?;
         if plain.dim(1)? == 0 {
             return Ok(structured);
         }
-        let alone = crate::ops::mlp::generated_mlp_logits(&self.w1, &rest, plain)?;
+        let alone = hyperpose_kernels::mlp::generated_mlp_logits(&self.w1, &rest, plain)?;
         Tensor::cat(&[&structured, &alone], 1)
     }
 
@@ -242,15 +242,15 @@ impl Head {
 
     /// From now on, the hyper-layer `head.w1` (9.4 M weights at the tuned settings) leaves its
     /// weight's gradient as factors in the returned slot instead of the gradient store, where
-    /// the fused CPU op runs on f32 (`ops::outer`); returns the weight's id with the slot.
+    /// the fused CPU op runs on f32 (`hyperpose_kernels::deferred_grad`); returns the weight's id with the slot.
     /// Whoever calls this must take the gradient from the slot after each backward pass and
     /// hand it to the optimiser (`Adam::step_with`), as the trainer does. `None` (and nothing
     /// changes) for the IPDF head, other kernels or devices, f64 weights, and CPUs without
     /// AVX2 and FMA, where writing the gradient out is as fast.
     pub fn defer_weight_grad(&mut self) -> Option<(TensorId, DeferredGrad)> {
         let HeadInner::Hyper { w1, .. } = &self.inner else { return None };
-        let fits = crate::ops::fused(self.kernels, &w1.weight) && w1.weight.dtype() == candle_core::DType::F32;
-        if !fits || !crate::ops::outer::fused_adam_available() {
+        let fits = hyperpose_kernels::fused(self.kernels, &w1.weight) && w1.weight.dtype() == candle_core::DType::F32;
+        if !fits || !hyperpose_kernels::deferred_grad::fused_adam_available() {
             return None;
         }
         let slot = self.defer_w1.get_or_insert_with(DeferredGrad::new).clone();
@@ -309,7 +309,7 @@ impl Head {
     /// Whether [`Head::logits_klein`] applies to features like `features`: the hypernetwork
     /// head with the fused CPU ops (checked before the caller embeds anything).
     pub fn fuses_klein(&self, features: &Tensor) -> bool {
-        self.is_hyper() && crate::ops::fused(self.kernels, features)
+        self.is_hyper() && hyperpose_kernels::fused(self.kernels, features)
     }
 
     /// [`GeneratedMlp::logits_klein`] of the image features `[B, F]`; an error where
@@ -318,7 +318,7 @@ impl Head {
         &self,
         features: &Tensor,
         groups: &Tensor,
-        classes: &[crate::ops::klein::FeatureClass],
+        classes: &[hyperpose_kernels::klein::FeatureClass],
         plain: &Tensor,
     ) -> CResult<Tensor> {
         let mlp = match self.generate(features)? {
@@ -340,8 +340,8 @@ impl Head {
                 Some(mlp) => mlp.logits_with(emb, self.kernels),
                 None => unreachable!("a hypernetwork head always generates an MLP"),
             },
-            HeadInner::Ipdf { feat, rot, layers, out } if crate::ops::fused(self.kernels, emb) => {
-                use crate::ops::dense::dense;
+            HeadInner::Ipdf { feat, rot, layers, out } if hyperpose_kernels::fused(self.kernels, emb) => {
+                use hyperpose_kernels::dense::dense;
                 let b = features.dim(0)?;
                 // The image term is the first layer's per-image bias.
                 let first = feat.forward(features)?.broadcast_add(&rot.bias)?;

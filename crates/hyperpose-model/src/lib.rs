@@ -1,5 +1,8 @@
 //! # hyperpose-model
 //!
+//! **The model and its run folder: what a trained HyperPosePDF or IPDF network is and computes;
+//! training lives in `hyperpose-train`, the CPU kernels in `hyperpose-kernels`.**
+//!
 //! The HyperPosePDF model (and the Implicit-PDF baseline) in candle: an image goes through a
 //! ResNet trunk with torchvision parameter names; the feature vector either *generates* the
 //! weights of a small MLP over embedded rotations (HyperPosePDF) or is fed jointly with the
@@ -11,13 +14,14 @@
 //!   checkpoint loading ([`Model::load`] reads a run folder);
 //! - [`resnet`]: the backbones; [`pool`]: max pooling with an exact gradient;
 //! - [`head`]: the two heads and the hypernetwork's initialisation rule;
-//! - [`adam`]: the fused in-place Adam; [`train`]: the training loop, checkpoints and resume;
-//!   [`budget`]: runs planned to, and stopped at, a wall-clock budget;
+//! - [`embedding`]: the rotation embeddings as model layers; [`queries`]: the rotations a
+//!   training step scores;
+//! - [`config`]: the architecture and the run configuration (`config.toml`); [`checkpoint`]:
+//!   the run folder's files; [`params`]: the parameter store; [`device`]: CPU or CUDA;
+//! - [`bench`]: timings of the grid densities;
 //! - [`density`]: the fused CPU kernel for a generated MLP over millions of rotations;
 //! - [`predict`]: inference from a run folder ([`predict::Predictor`]): images in, log
-//!   densities over SO(3) out, preprocessed exactly as in training;
-//! - [`alloc`] and [`fpenv`]: the process settings training wants (glibc's heap kept, and
-//!   subnormal floats flushed to zero).
+//!   densities over SO(3) out, preprocessed exactly as in training.
 //!
 //! ```
 //! use candle_core::{Device, Tensor};
@@ -37,29 +41,22 @@
 
 #![warn(missing_docs)]
 
-pub mod adam;
-pub mod alloc;
 pub mod bench;
-pub mod budget;
 pub mod checkpoint;
 pub mod config;
 pub mod density;
+pub mod device;
 pub mod embedding;
 pub mod error;
-pub mod fpenv;
 pub mod head;
 pub mod ipdf_cpu;
 mod model;
-pub mod ops;
 pub mod params;
 pub mod pool;
 pub mod predict;
+pub mod queries;
 pub mod resnet;
-pub mod simd;
-pub mod threads;
-pub mod train;
 
-pub use adam::{Adam, AdamConfig};
 pub use config::{DataFormat, Kernels, ModelConfig, Precision, QueryMode, TrainConfig};
 pub use embedding::{EmbeddingConfig, PositionalFormConfig};
 pub use error::{ModelError, Result};

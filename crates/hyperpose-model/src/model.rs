@@ -6,15 +6,15 @@ use candle_core::{DType, Device, Tensor, D};
 use nalgebra::Rotation3;
 use so3_grid::HopfGrid;
 
-use crate::checkpoint::{CheckpointState, WEIGHTS_FILE};
+use crate::checkpoint::{write_checkpoint, CheckpointState, WEIGHTS_FILE};
 use crate::config::{ModelConfig, TrainConfig};
 use crate::density::{logsumexp, mlp_logits, CpuMlp};
 use crate::embedding::Embedding;
 use crate::error::{ModelError, Result};
 use crate::head::Head;
-use crate::ops::klein::{FeatureClass, GROUP};
 use crate::params::ParamStore;
 use crate::resnet::{load_torchvision, BatchNorm2d, ResNet};
+use hyperpose_kernels::klein::{FeatureClass, GROUP};
 
 /// Prefix of the backbone's parameters in our checkpoints (the rest is torchvision's name).
 pub const BACKBONE_PREFIX: &str = "backbone.";
@@ -84,6 +84,28 @@ impl Model {
         Ok((model, state.config))
     }
 
+    /// Writes this model as a run folder that [`Model::load`] and the predictor read: its
+    /// weights and a `state.json` of `cfg` at step 0, with no optimiser state (so the run
+    /// cannot be resumed). `cfg.model` must be this model's configuration.
+    pub fn save_run(&self, run_dir: &Path, cfg: &TrainConfig) -> Result<()> {
+        if cfg.model != self.cfg {
+            return Err(ModelError::Invalid("save_run: the configuration's model is not this model's".into()));
+        }
+        std::fs::create_dir_all(run_dir).map_err(|e| ModelError::io(run_dir, e))?;
+        let state = CheckpointState {
+            version: 1,
+            config: cfg.clone(),
+            step: 0,
+            adam_step: 0,
+            rng_seed: cfg.seed,
+            seconds: 0.0,
+            log_loss_sum: 0.0,
+            log_loss_count: 0,
+        };
+        let save_weights = |path: &Path| self.save_weights(path);
+        write_checkpoint(run_dir, &state, &[(WEIGHTS_FILE, &save_weights)])
+    }
+
     /// The architecture.
     pub fn config(&self) -> &ModelConfig {
         &self.cfg
@@ -101,7 +123,9 @@ impl Model {
 
     /// [`Head::defer_weight_grad`]: from now on the hyper-layer's weight gradient is left in
     /// the returned slot, for the optimiser to take after each backward pass.
-    pub fn defer_hyper_weight_grad(&mut self) -> Option<(candle_core::TensorId, crate::ops::outer::DeferredGrad)> {
+    pub fn defer_hyper_weight_grad(
+        &mut self,
+    ) -> Option<(candle_core::TensorId, hyperpose_kernels::deferred_grad::DeferredGrad)> {
         self.head.defer_weight_grad()
     }
 
@@ -170,8 +194,8 @@ impl Model {
             return Err(ModelError::Invalid(format!("{} queries for {b} images", queries.len())));
         }
         let q = queries.len() / b;
-        let emb = crate::ops::profile::time("phase.embedding", || self.embed(queries, &[b, q]))?;
-        let _g = crate::ops::profile::scope("phase.head_forward");
+        let emb = hyperpose_kernels::profile::time("phase.embedding", || self.embed(queries, &[b, q]))?;
+        let _g = hyperpose_kernels::profile::scope("phase.head_forward");
         Ok(self.head.logits(features, &emb)?)
     }
 
@@ -193,7 +217,7 @@ impl Model {
 
     /// Logits `[B, Q]` as [`Model::logits`], where each image's first `4·groups` queries are
     /// Klein groups: query `4g + k` is `diag(KLEIN[k])` times query `4g` (two of its rows
-    /// negated, [`crate::ops::klein`]), as [`crate::train::make_klein_queries`] draws them.
+    /// negated, [`hyperpose_kernels::klein`]), as [`crate::queries::make_klein_queries`] draws them.
     /// The hypernetwork head on the CPU with an embedding that has Klein classes
     /// ([`Embedding::klein_classes`]: positional, Wigner-D, concatenations of them) then embeds
     /// one query per group and computes the generated MLP's first layer once per group;
@@ -220,10 +244,10 @@ impl Model {
             }
             (base, alone)
         };
-        let embedded = crate::ops::profile::time("phase.embedding", || -> candle_core::Result<_> {
+        let embedded = hyperpose_kernels::profile::time("phase.embedding", || -> candle_core::Result<_> {
             Ok((self.embed(&base, &[b, groups])?, self.embed(&alone, &[b, plain])?))
         })?;
-        let _g = crate::ops::profile::scope("phase.head_forward");
+        let _g = hyperpose_kernels::profile::scope("phase.head_forward");
         Ok(self.head.logits_klein(features, &embedded.0, classes, &embedded.1)?)
     }
 
@@ -239,9 +263,9 @@ impl Model {
         if !(negative_weight.is_finite() && negative_weight > 0.0) {
             return Err(ModelError::Invalid(format!("negative_weight must be positive, got {negative_weight}")));
         }
-        let f = crate::ops::profile::time("phase.trunk_forward", || self.features_t(images, true))?;
+        let f = hyperpose_kernels::profile::time("phase.trunk_forward", || self.features_t(images, true))?;
         let logits = self.logits_klein(&f, queries, groups)?;
-        let _g = crate::ops::profile::scope("phase.loss");
+        let _g = hyperpose_kernels::profile::scope("phase.loss");
         let q = logits.dim(1)?;
         let logits = if negative_weight == 1.0 {
             logits

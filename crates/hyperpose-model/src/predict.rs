@@ -6,8 +6,7 @@
 //!
 //! ```
 //! use hyperpose_model::predict::{PredictOptions, Predictor};
-//! use hyperpose_model::train::Trainer;
-//! use hyperpose_model::{HeadConfig, ModelConfig, TrainConfig};
+//! use hyperpose_model::{HeadConfig, Model, ModelConfig, TrainConfig};
 //! use so3_grid::HopfGrid;
 //!
 //! // A run folder (here an untrained model; normally `hyperpose train`'s --out).
@@ -17,7 +16,7 @@
 //!     model: ModelConfig { head: HeadConfig::Hyper { hidden: 8 }, ..ModelConfig::default() },
 //!     ..TrainConfig::default()
 //! };
-//! Trainer::new(cfg)?.checkpoint(dir.path())?;
+//! Model::new(&cfg.model, &candle_core::Device::Cpu, cfg.seed)?.save_run(dir.path(), &cfg)?;
 //!
 //! let predictor = Predictor::load(dir.path(), &candle_core::Device::Cpu)?;
 //! let photo = image::RgbImage::from_pixel(120, 80, image::Rgb([200, 30, 30]));

@@ -17,9 +17,9 @@ use serde::{Deserialize, Serialize};
 
 use crate::config::Kernels;
 use crate::error::{ModelError, Result};
-use crate::ops;
 use crate::params::{Init, ParamStore};
 use crate::pool::max_pool2d;
+use hyperpose_kernels as ops;
 
 /// Which ResNet.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

@@ -272,15 +272,15 @@ fn siren_head_gradients_match_on_the_fused_op() {
     }
 }
 
-/// Klein-group queries ([`hyperpose_model::train::make_klein_queries`]): each group is one
+/// Klein-group queries ([`hyperpose_model::queries::make_klein_queries`]): each group is one
 /// rotation with two rows negated three ways, the ground truth is the last query, and the
 /// model's Klein path (the first layer once per group) gives the logits and every head
 /// gradient of the same queries embedded one by one, with the fused kernels and with candle's,
 /// for a positional encoding and for Wigner-D features.
 #[test]
 fn klein_queries_give_the_logits_and_gradients_of_the_queries_one_by_one() {
-    use hyperpose_model::ops::klein::{klein_turn, GROUP, KLEIN};
-    use hyperpose_model::train::{klein_groups, make_klein_queries};
+    use hyperpose_kernels::klein::{klein_turn, GROUP, KLEIN};
+    use hyperpose_model::queries::{klein_groups, make_klein_queries};
     let gts: Vec<[f32; 9]> = so3_grid::uniform_rotations(8, 3).iter().map(so3_grid::to_row_major_f32).collect();
     let q = 203;
     let groups = klein_groups(q);
@@ -600,7 +600,7 @@ fn only_the_fused_f32_hyper_layer_defers_its_weight_gradient() {
     let hyper = ModelConfig { backbone_width: 8, ..small(HeadConfig::Hyper { hidden: 8 }, EmbeddingConfig::default()) };
     let mut m = Model::new(&hyper, &dev, 0).unwrap();
     let got = m.defer_hyper_weight_grad();
-    assert_eq!(got.is_some(), hyperpose_model::ops::outer::fused_adam_available());
+    assert_eq!(got.is_some(), hyperpose_kernels::deferred_grad::fused_adam_available());
     if let Some((id, _)) = got {
         assert_eq!(id, m.params().get("head.w1.weight").unwrap().var.as_tensor().id());
     }

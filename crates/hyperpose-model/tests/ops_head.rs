@@ -1,9 +1,9 @@
-//! The fused generated-MLP op ([`hyperpose_model::ops::mlp`]) against candle's ops: values
+//! The fused generated-MLP op ([`hyperpose_kernels::mlp`]) against candle's ops: values
 //! (f32), gradients against candle's autograd (f32) and against finite differences (f64).
 
 use candle_core::{DType, Device, Tensor, Var};
+use hyperpose_kernels::mlp::{generated_mlp_logits, CHUNK};
 use hyperpose_model::head::GeneratedMlp;
-use hyperpose_model::ops::mlp::{generated_mlp_logits, CHUNK};
 
 /// Deterministic values in [-scale, scale] (splitmix64).
 fn values(n: usize, seed: u64, scale: f64) -> Vec<f64> {
@@ -210,7 +210,7 @@ fn rejects_bad_shapes() {
 /// against finite differences (f64), and no gradient for a constant input.
 #[test]
 fn linear_matches_candle_and_finite_differences() {
-    use hyperpose_model::ops::mlp::linear;
+    use hyperpose_kernels::mlp::linear;
     let dev = Device::Cpu;
     // (B, F, N): N below, at and off a multiple of the 512-row blocks.
     for (i, &(b, f, n)) in [(1, 1, 1), (3, 7, 513), (16, 64, 1100)].iter().enumerate() {
@@ -287,8 +287,8 @@ fn linear_matches_candle_and_finite_differences() {
 /// of the weight gradient that [`linear`] returns (f32); f64 keeps all three in the store.
 #[test]
 fn deferred_linear_leaves_the_weight_gradient_in_its_slot() {
-    use hyperpose_model::ops::mlp::{linear, linear_deferred};
-    use hyperpose_model::ops::outer::DeferredGrad;
+    use hyperpose_kernels::deferred_grad::DeferredGrad;
+    use hyperpose_kernels::mlp::{linear, linear_deferred};
     let dev = Device::Cpu;
     // (B, F, N): F below, at and off the kernels' 16-column tiles, and an empty batch.
     for (i, &(b, f, n)) in [(1, 1, 1), (3, 7, 513), (7, 40, 300), (16, 64, 1100), (0, 16, 20)].iter().enumerate() {
@@ -354,7 +354,7 @@ fn dense_reference(x: &Tensor, w: &Tensor, bias: &Tensor, relu: bool) -> Tensor 
 /// off the chunk.
 #[test]
 fn dense_matches_candle_and_finite_differences() {
-    use hyperpose_model::ops::dense::{dense, ROWS};
+    use hyperpose_kernels::dense::{dense, ROWS};
     let dev = Device::Cpu;
     for (k, &(b, q, i, o, relu)) in
         [(1, 1, 1, 1, true), (2, 7, 5, 3, false), (3, ROWS + 9, 24, 40, true), (2, 2 * ROWS, 64, 1, false)]
@@ -435,12 +435,12 @@ fn dense_matches_candle_and_finite_differences() {
     assert!(err.to_string().contains("do not fit"), "{err}");
 }
 
-/// The Klein op ([`hyperpose_model::ops::klein`]) against the plain op's candle reference on
+/// The Klein op ([`hyperpose_kernels::klein`]) against the plain op's candle reference on
 /// the four queries of each group embedded one by one: features of class `c` multiplied by
 /// their sign under each of the group's rotations.
 mod klein {
     use super::*;
-    use hyperpose_model::ops::klein::{klein_mlp_logits, FeatureClass, GROUP, KLEIN};
+    use hyperpose_kernels::klein::{klein_mlp_logits, FeatureClass, GROUP, KLEIN};
 
     /// Classes spread over the features out of order; `skip` leaves classes out (empty blocks).
     fn classes(e: usize, skip: &[usize]) -> Vec<FeatureClass> {

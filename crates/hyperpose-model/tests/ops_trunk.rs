@@ -3,7 +3,7 @@
 //! whole ResNet-18 trunk with `Kernels::Fused` against `Kernels::Candle`.
 
 use candle_core::{DType, Device, Tensor, Var};
-use hyperpose_model::ops::{bn, conv, maxpool};
+use hyperpose_kernels::{bn, conv, maxpool};
 use hyperpose_model::resnet::batch_norm_train as candle_bn_train;
 use hyperpose_model::{BackboneKind, Kernels, Model, ModelConfig};
 
@@ -151,17 +151,17 @@ fn the_avx2_kernels_run_where_the_cpu_has_avx2() {
     // The profile's region names say which kernel ran (no other test here records one):
     // a stage-1-like 16×16 plane goes direct, a layer4-like 2×2 plane to the small-plane
     // kernels, each only on a CPU with AVX2 and FMA.
-    let avx2 = hyperpose_model::simd::avx2_fma();
+    let avx2 = hyperpose_kernels::simd::avx2_fma();
     for (dims, fast, otherwise) in [
         ([2, 8, 16, 16], "conv.bwd_direct", "conv.bwd_per_image"),
         ([16, 8, 2, 2], "conv.bwd_lanes", "conv.bwd_weight"),
     ] {
         let x = Var::from_tensor(&rand_t(&dims, 71, DType::F32)).unwrap();
         let wt = Var::from_tensor(&rand_t(&[16, 8, 3, 3], 72, DType::F32)).unwrap();
-        hyperpose_model::ops::profile::enable(true);
+        hyperpose_kernels::profile::enable(true);
         conv::conv2d(x.as_tensor(), wt.as_tensor(), 1, 1).unwrap().sum_all().unwrap().backward().unwrap();
-        hyperpose_model::ops::profile::enable(false);
-        let ran: Vec<_> = hyperpose_model::ops::profile::take().iter().map(|e| e.name).collect();
+        hyperpose_kernels::profile::enable(false);
+        let ran: Vec<_> = hyperpose_kernels::profile::take().iter().map(|e| e.name).collect();
         let want = if avx2 { fast } else { otherwise };
         assert!(ran.contains(&want), "{dims:?}: {want} did not run: {ran:?}");
     }

@@ -187,7 +187,7 @@ impl Model {
     #[staticmethod]
     #[pyo3(signature = (run_dir, device = "cpu"))]
     fn load(py: Python<'_>, run_dir: PathBuf, device: &str) -> PyResult<Model> {
-        let dev = hyperpose_model::train::device_for(device).map_err(|e| PyValueError::new_err(e.to_string()))?;
+        let dev = hyperpose_model::device::device_for(device).map_err(|e| PyValueError::new_err(e.to_string()))?;
         let predictor = py.detach(|| Predictor::load(&run_dir, &dev)).map_err(|e| match e {
             ModelError::NotFound { .. } => PyFileNotFoundError::new_err(e.to_string()),
             e => PyValueError::new_err(format!("cannot load the run {}: {e}", run_dir.display())),

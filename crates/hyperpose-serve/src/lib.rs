@@ -5,7 +5,7 @@
 //! that arrive together (docs/serving.md has the endpoints, limits and status codes).
 //!
 //! ```
-//! use hyperpose_model::train::Trainer;
+//! use hyperpose_train::Trainer;
 //! use hyperpose_model::{HeadConfig, ModelConfig, TrainConfig};
 //! use hyperpose_serve::{ServeOptions, Service};
 //! use tower::ServiceExt;

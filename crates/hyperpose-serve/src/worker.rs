@@ -136,10 +136,10 @@ pub struct BatchOptions {
 /// setup.
 pub fn start(predictor: Predictor, opts: BatchOptions) -> std::io::Result<(Queue, std::thread::JoinHandle<()>)> {
     let (tx, rx) = std::sync::mpsc::sync_channel(opts.queue.max(1));
-    let flush = hyperpose_model::fpenv::flushing();
+    let flush = hyperpose_kernels::fpenv::flushing();
     let handle = std::thread::Builder::new().name("hyperpose-model".into()).spawn(move || {
         if flush {
-            hyperpose_model::fpenv::flush_this_thread();
+            hyperpose_kernels::fpenv::flush_this_thread();
         }
         Worker { predictor, grids: HashMap::new() }.run(rx, opts);
     })?;
@@ -311,8 +311,8 @@ fn plot(grid: &HopfGrid, logits: &[f32], image: &image::RgbImage) -> Result<Stri
 pub(crate) mod tests {
     use super::*;
     use hyperpose_model::predict::Prediction;
-    use hyperpose_model::train::Trainer;
     use hyperpose_model::{HeadConfig, ModelConfig, TrainConfig};
+    use hyperpose_train::Trainer;
 
     pub(crate) fn tiny_predictor() -> Predictor {
         let cfg = TrainConfig {

@@ -3,10 +3,9 @@
 //! benchmark ([`crate::quality`]).
 
 use anyhow::Result;
-use hyperpose_model::bench::{
-    density, median, parity, predictor_density, train_step_kernels, train_step_profile, TrainStepBench,
-};
+use hyperpose_model::bench::{density, predictor_density};
 use hyperpose_model::{Kernels, QueryMode};
+use hyperpose_train::bench::{median, parity, train_step_kernels, train_step_profile, TrainStepBench};
 use serde_json::{json, Value};
 use std::path::Path;
 
@@ -72,7 +71,7 @@ impl StepSpec {
             "queries": self.queries,
             "query_mode": self.query_mode,
             "head": self.head,
-            "simd": hyperpose_model::simd::describe(),
+            "simd": hyperpose_kernels::simd::describe(),
         })
     }
 }
@@ -90,7 +89,7 @@ pub fn kernels_by_name(name: &str) -> Result<Kernels> {
 /// timed in each of `layouts` (comma-separated: auto, batched, per-image, direct, lanes), one
 /// line per shape and layout.
 pub fn conv_lines(width: usize, size: usize, batch: usize, runs: usize, layouts: &str) -> Result<Vec<Value>> {
-    use hyperpose_model::ops::conv::ConvLayout;
+    use hyperpose_kernels::conv::ConvLayout;
     let layouts = layouts
         .split(',')
         .map(|l| {
@@ -107,7 +106,7 @@ pub fn conv_lines(width: usize, size: usize, batch: usize, runs: usize, layouts:
         })
         .collect::<Result<Vec<_>>>()?;
     let mut lines = Vec::new();
-    for c in hyperpose_model::bench::conv_layers(width, size, batch, runs, &layouts)? {
+    for c in hyperpose_train::bench::conv_layers(width, size, batch, runs, &layouts)? {
         let mut line = serde_json::to_value(&c)?;
         line["bench"] = json!("conv");
         line["gflops_forward"] = json!(c.gflop / c.forward_s);
@@ -144,7 +143,7 @@ pub fn train_step_lines(spec: &StepSpec, runs: usize, kernels: &str, profile: bo
     line["hidden"] = json!(b.head.width());
     line["kernels"] = json!(kernels);
     line["profile"] = json!(profile);
-    line["elementwise_threads"] = json!(hyperpose_model::threads::elementwise_threads());
+    line["elementwise_threads"] = json!(hyperpose_kernels::threads::elementwise_threads());
     lines.push(with_times(line, &times));
     Ok(lines)
 }
@@ -168,7 +167,7 @@ pub fn parity_line(spec: &StepSpec, kernels: &str, reference: (&str, &str), leve
 /// The log density of one image over the level-`level` grid, `runs` times: of the default
 /// model, or of a trained run through [`hyperpose_model::predict::Predictor`].
 pub fn density_line(level: u32, runs: usize, device: &str, checkpoint: Option<&Path>) -> Result<Value> {
-    let dev = hyperpose_model::train::device_for(device)?;
+    let dev = hyperpose_model::device::device_for(device)?;
     Ok(match checkpoint {
         None => with_times(json!({"bench": "density", "level": level}), &density(level, runs, &dev)?),
         Some(run) => with_times(

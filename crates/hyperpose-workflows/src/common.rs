@@ -79,7 +79,7 @@ pub fn data_source(path: &Path, format: DataFormat, sel: &Selection) -> Result<D
 /// Loads a run folder onto the device named `device` (`cpu` or `cuda`) as a [`Predictor`],
 /// whose messages say what is missing.
 pub fn load_predictor(dir: &Path, device: &str) -> Result<Predictor> {
-    let device = hyperpose_model::train::device_for(device)?;
+    let device = hyperpose_model::device::device_for(device)?;
     Predictor::load(dir, &device).with_context(|| format!("cannot load the checkpoint {}", dir.display()))
 }
 

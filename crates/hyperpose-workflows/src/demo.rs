@@ -5,9 +5,9 @@
 
 use anyhow::{bail, Context, Result};
 use hyperpose_data::Shape;
-use hyperpose_model::budget::{plan, train_within};
-use hyperpose_model::train::TrainOptions;
 use hyperpose_model::TrainConfig;
+use hyperpose_train::budget::{plan, train_within};
+use hyperpose_train::train::TrainOptions;
 use so3_grid::HopfGrid;
 use std::fmt::Write as _;
 use std::path::{Path, PathBuf};

@@ -309,8 +309,8 @@ fn estimated_len(path: &Path, split: hyperpose_data::Split, shapes: usize) -> Op
 #[cfg(test)]
 pub(crate) mod tests {
     use super::*;
-    use hyperpose_model::train::Trainer;
     use hyperpose_model::{HeadConfig, ModelConfig, TrainConfig};
+    use hyperpose_train::train::Trainer;
 
     /// A fresh scratch folder.
     pub(crate) fn scratch(name: &str) -> PathBuf {

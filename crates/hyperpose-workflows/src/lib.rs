@@ -13,7 +13,8 @@
 //!
 //! ```
 //! use hyperpose_workflows::{eval, grid};
-//! use hyperpose_model::{train::Trainer, HeadConfig, ModelConfig, TrainConfig};
+//! use hyperpose_model::{HeadConfig, ModelConfig, TrainConfig};
+//! use hyperpose_train::Trainer;
 //!
 //! // `hyperpose grid --level 0 --dtype f32 --out grid.npy`, called as a function.
 //! let dir = tempfile::tempdir()?;

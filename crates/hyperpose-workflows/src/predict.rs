@@ -4,7 +4,8 @@
 //! [`hyperpose_model::predict::Predictor::predict`]'s; this adds files in and out.
 //!
 //! ```
-//! use hyperpose_model::{train::Trainer, HeadConfig, ModelConfig, TrainConfig};
+//! use hyperpose_model::{HeadConfig, ModelConfig, TrainConfig};
+//! use hyperpose_train::Trainer;
 //! use hyperpose_workflows::predict::{predict, text, PredictRequest};
 //!
 //! let dir = tempfile::tempdir()?;

@@ -6,10 +6,10 @@ use std::sync::atomic::Ordering;
 
 use anyhow::{bail, Context};
 use hyperpose_model::checkpoint::RunLock;
-use hyperpose_model::train::{
+use hyperpose_model::{DataFormat, TrainConfig};
+use hyperpose_train::train::{
     existing_run_file, remove_run, reopen_run, start_run, stop_request, TrainOptions, TrainSummary,
 };
-use hyperpose_model::{DataFormat, TrainConfig};
 
 /// A new run (`config`, flags, `out`) or the continuation of one (`resume`): `hyperpose
 /// train`'s options, every override `None` by default.
@@ -83,11 +83,11 @@ pub struct TrainRequest {
     pub profile: bool,
 }
 
-/// The recorded [`profile`](hyperpose_model::ops::profile) regions of `steps` iterations
+/// The recorded [`profile`](hyperpose_kernels::profile) regions of `steps` iterations
 /// that took `seconds`, largest first, as JSON objects (and clears them).
 pub fn profile_lines(steps: u64, seconds: f64) -> Vec<serde_json::Value> {
     let n = steps.max(1) as f64;
-    hyperpose_model::ops::profile::take()
+    hyperpose_kernels::profile::take()
         .into_iter()
         .map(|e| {
             serde_json::json!({
@@ -208,9 +208,9 @@ pub struct TrainOutcome {
 /// touched, holds the run's lock, records the invocation in `run.json`, trains with
 /// checkpoints.
 pub fn train(args: &TrainRequest) -> anyhow::Result<TrainOutcome> {
-    hyperpose_model::alloc::tune_allocator();
+    hyperpose_kernels::alloc::tune_allocator();
     let opts = TrainOptions { progress: !args.quiet, stop_after: None };
-    hyperpose_model::ops::profile::enable(args.profile);
+    hyperpose_kernels::profile::enable(args.profile);
     let (summary, dir) = if let Some(dir) = &args.resume {
         if args.config.is_some() || args.data.is_some() {
             bail!("--resume uses the run's saved configuration; drop --config/--data");
@@ -295,9 +295,9 @@ pub fn record_invocation(run_dir: &std::path::Path) -> anyhow::Result<()> {
         "candle_version": "0.11",
         "os": std::env::consts::OS,
         "arch": std::env::consts::ARCH,
-        "subnormals_flushed": hyperpose_model::fpenv::flushing(),
-        "elementwise_threads": hyperpose_model::threads::elementwise_threads(),
-        "kernels_simd": hyperpose_model::simd::describe(),
+        "subnormals_flushed": hyperpose_kernels::fpenv::flushing(),
+        "elementwise_threads": hyperpose_kernels::threads::elementwise_threads(),
+        "kernels_simd": hyperpose_kernels::simd::describe(),
         "unix_time": unix,
     });
     match info.get_mut("invocations").and_then(|v| v.as_array_mut()) {

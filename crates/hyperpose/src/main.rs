@@ -66,7 +66,7 @@ enum Command {
 fn set_subnormals() -> anyhow::Result<()> {
     match std::env::var("HYPERPOSE_SUBNORMALS").as_deref() {
         Err(std::env::VarError::NotPresent) | Ok("flush") => {
-            hyperpose_model::fpenv::flush_subnormals();
+            hyperpose_kernels::fpenv::flush_subnormals();
             Ok(())
         }
         Ok("keep") => Ok(()),
@@ -77,7 +77,7 @@ fn set_subnormals() -> anyhow::Result<()> {
 
 /// Refuses a value of `HYPERPOSE_KERNELS` other than `auto` or `portable`.
 fn check_kernels_env() -> anyhow::Result<()> {
-    use hyperpose_model::simd;
+    use hyperpose_kernels::simd;
     match std::env::var(simd::ENV) {
         Err(std::env::VarError::NotPresent) => Ok(()),
         Ok(v) if simd::parse_env(&v).is_some() => Ok(()),
@@ -87,8 +87,8 @@ fn check_kernels_env() -> anyhow::Result<()> {
 }
 
 fn main() {
-    // Before anything else, while this is the only thread (hyperpose_model::threads).
-    hyperpose_model::threads::prefer_serial_elementwise();
+    // Before anything else, while this is the only thread (hyperpose_kernels::threads).
+    hyperpose_kernels::threads::prefer_serial_elementwise();
     let cli = Cli::parse();
     let result = check_kernels_env().and_then(|()| set_subnormals()).and_then(|()| match cli.command {
         Command::Demo(args) => cmd::demo::run(args),

@@ -108,7 +108,7 @@ fn conv_times_every_trunk_shape_in_each_layout_and_names_the_kernels() {
         }
     }
     // layer1 at 32² input: 8×8 planes, rows of one vector: direct on an AVX2 CPU.
-    let avx2 = hyperpose_model::simd::avx2_fma();
+    let avx2 = hyperpose_kernels::simd::avx2_fma();
     let layer1 = lines.iter().find(|v| v["layer"] == "layer1" && v["layout"] == "Auto").unwrap();
     assert_eq!(layer1["kernel"], if avx2 { "direct" } else { "per_image" }, "{layer1}");
     let o = hyperpose(&[&args[..], &["--layouts", "auto,fastest"]].concat());

@@ -244,7 +244,7 @@ unsafe fn rows_avx2<K: ChunkKernel>(kernel: &K, rotations: &[[f32; 9]], out: &mu
 }
 
 /// Whether `HYPERPOSE_KERNELS=portable` asks for the portable build on any CPU (as
-/// `hyperpose_model::simd` reads it; this crate stays free of that one), read once.
+/// `hyperpose_kernels::simd` reads it; this crate stays free of that one), read once.
 #[cfg(target_arch = "x86_64")]
 fn portable_forced() -> bool {
     static FORCED: std::sync::OnceLock<bool> = std::sync::OnceLock::new();

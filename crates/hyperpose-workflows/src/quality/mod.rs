@@ -5,7 +5,7 @@
 //! One command runs the whole protocol so that anyone can rerun it and get comparable
 //! figures: the same renders (cached by their specification), the same backbone, batch and
 //! queries for every head, a schedule planned to end at the budget
-//! ([`hyperpose_model::budget`]), and the evaluation code of `hyperpose eval`.
+//! ([`hyperpose_train::budget`]), and the evaluation code of `hyperpose eval`.
 //!
 //! As a library: [`QualityConfig`] is the protocol as plain data and [`run_benchmark`] runs it;
 //! the command only turns its flags into a [`QualityRequest`] ([`QualityConfig::new`]).
@@ -26,9 +26,9 @@ mod report;
 
 use anyhow::{bail, Context, Result};
 use hyperpose_data::Shape;
-use hyperpose_model::budget::{plan, train_within, BudgetSummary};
-use hyperpose_model::train::TrainOptions;
 use hyperpose_model::{EmbeddingConfig, HeadConfig, PositionalFormConfig, TrainConfig};
+use hyperpose_train::budget::{plan, train_within, BudgetSummary};
+use hyperpose_train::train::TrainOptions;
 use serde_json::{json, Map, Value};
 use so3_grid::HopfGrid;
 use std::path::{Path, PathBuf};
@@ -546,8 +546,8 @@ fn run_one(
         cfg.model.embedding
     ));
     crate::train::record_invocation(&dir)?;
-    hyperpose_model::ops::profile::enable(p.profile);
-    let _ = hyperpose_model::ops::profile::take();
+    hyperpose_kernels::profile::enable(p.profile);
+    let _ = hyperpose_kernels::profile::take();
     let summary = train_within(
         cfg.clone(),
         &dir,
@@ -558,7 +558,7 @@ fn run_one(
     )
     .with_context(|| format!("training {}", dir.display()))?;
     if p.profile {
-        hyperpose_model::ops::profile::enable(false);
+        hyperpose_kernels::profile::enable(false);
         let text: String =
             crate::train::profile_lines(summary.steps, summary.seconds).iter().map(|l| format!("{l}\n")).collect();
         write_atomic(&dir.join("profile.jsonl"), text.as_bytes())?;

@@ -19,7 +19,7 @@
 //! im2col and col2im are parallel over rows and image planes.
 //!
 //! **Direct**, for the 3×3 stride-1 convolutions of the first two stages and the stem in f32
-//! on an AVX2 CPU: `ops::direct`'s kernels read the zero-padded image in place, with no
+//! on an AVX2 CPU: `conv::padded_plane`'s kernels read the zero-padded image in place, with no
 //! column matrix, images in parallel as per image. On the 2-core AVX2 EPYC they run at 70–77 GFLOP/s on one
 //! core where `gemm` ran these shapes at 53–62 with its columns already in cache
 //! (docs/performance.md).
@@ -35,11 +35,13 @@ use std::sync::Mutex;
 use candle_core::backend::BackendStorage;
 use rayon::prelude::*;
 
-use crate::ops::gemm;
-use crate::ops::profile;
-use crate::ops::storage::{build_par, build_with, cpu_slice, from_vec, with_slice, zero};
+use crate::gemm;
+use crate::profile;
+use crate::storage::{build_par, build_with, cpu_slice, from_vec, with_slice, zero};
 #[cfg(target_arch = "x86_64")]
-use crate::ops::{direct, lanes};
+mod padded_plane;
+#[cfg(target_arch = "x86_64")]
+mod small_plane;
 
 /// Sizes of one convolution.
 #[derive(Debug, Clone, Copy)]
@@ -272,12 +274,12 @@ pub enum ConvLayout {
     Batched,
     /// One single-threaded gemm per image, images in parallel.
     PerImage,
-    /// The direct kernels (`ops::direct`) where they apply: f32 on a CPU with AVX2 and FMA,
+    /// The direct kernels (`conv::padded_plane`) where they apply: f32 on a CPU with AVX2 and FMA,
     /// output rows a multiple of 8 pixels wide, output channels in eights, and either stride
     /// 1 with "same" padding and input channels in fours, or stride 2 and an input that needs
     /// no gradient (the stem). [`ConvLayout::PerImage`] elsewhere.
     Direct,
-    /// The small-plane kernels (`ops::lanes`) where they apply: f32 on a CPU with AVX2 and
+    /// The small-plane kernels (`conv::small_plane`) where they apply: f32 on a CPU with AVX2 and
     /// FMA and input channels in eights. [`ConvLayout::Batched`] elsewhere.
     Lanes,
 }
@@ -342,7 +344,7 @@ pub const LANES_MAX_PIXELS: usize = 64;
 /// Whether the small-plane kernels take `g` on this CPU.
 #[cfg(target_arch = "x86_64")]
 fn lanes_fit(g: &Geom) -> bool {
-    lanes::fits(g.cin)
+    small_plane::fits(g.cin)
 }
 
 /// The small-plane kernels are written for x86-64.
@@ -354,7 +356,7 @@ fn lanes_fit(_: &Geom) -> bool {
 /// Whether the direct kernels take `g` on this CPU, with its input gradient if `grad_input`.
 #[cfg(target_arch = "x86_64")]
 fn direct_fits(g: &Geom, grad_input: bool) -> bool {
-    window(g).fits(g.cout, grad_input) && super::skinny::available()
+    window(g).fits(g.cout, grad_input) && crate::hyper_linear::available()
 }
 
 /// The direct kernels are written for x86-64.
@@ -363,10 +365,10 @@ fn direct_fits(_: &Geom, _: bool) -> bool {
     false
 }
 
-/// One image's window for [`direct`].
+/// One image's window for [`padded_plane`].
 #[cfg(target_arch = "x86_64")]
-fn window(g: &Geom) -> direct::Window {
-    direct::Window { c_in: g.cin, h: g.h, w: g.w, k: g.k, s: g.s, p: g.p }
+fn window(g: &Geom) -> padded_plane::Window {
+    padded_plane::Window { c_in: g.cin, h: g.h, w: g.w, k: g.k, s: g.s, p: g.p }
 }
 
 /// A scratch buffer for one image's column matrix.
@@ -566,7 +568,7 @@ fn backward_per_image<T: WithDType>(
 #[cfg(target_arch = "x86_64")]
 fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut Vec<f32>) {
     dst.resize(rows * cols, 0.0);
-    super::skinny::columns_as_rows(src, rows, cols, 0, cols, rows, dst);
+    crate::hyper_linear::columns_as_rows(src, rows, cols, 0, cols, rows, dst);
 }
 
 /// The output `[B, Cout, H, W]` on the direct kernels, image by image; nothing is kept.
@@ -575,14 +577,14 @@ fn forward_direct(x: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
     let _p = profile::scope("conv.fwd");
     let (out, img) = (g.cout * g.pix(), g.cin * g.h * g.w);
     let (win, kk) = (window(g), g.k * g.k);
-    let wpk = direct::pack(w, g.cout, g.cin, kk, false);
+    let wpk = padded_plane::pack(w, g.cout, g.cin, kk, false);
     let n = g.b * out;
     let mut y = Vec::with_capacity(n);
     y.spare_capacity_mut()[..n].par_chunks_mut(out).enumerate().for_each_init(Vec::new, |xp, (b, yb)| {
         win.pad(&x[b * img..][..img], xp);
         // SAFETY: `direct_fits` checked AVX2, FMA and the sizes; yb holds the image's
         // cout·pix outputs, all of which the kernel writes.
-        unsafe { direct::forward(&win, xp, &wpk, g.cout, yb.as_mut_ptr() as *mut f32) };
+        unsafe { padded_plane::forward(&win, xp, &wpk, g.cout, yb.as_mut_ptr() as *mut f32) };
     });
     // SAFETY: every image's block was written, and the blocks cover 0..n.
     unsafe { y.set_len(n) };
@@ -604,7 +606,7 @@ fn backward_direct(
     let _p = profile::scope("conv.bwd_direct");
     let (img_in, img_out) = (g.cin * g.h * g.w, g.cout * g.pix());
     let (win, kk) = (window(g), g.k * g.k);
-    let adjoint = if want_dx { direct::pack(w, g.cout, g.cin, kk, true) } else { Vec::new() };
+    let adjoint = if want_dx { padded_plane::pack(w, g.cout, g.cin, kk, true) } else { Vec::new() };
     let aw = win.adjoint(g.cout);
     let (dwt, dx) = grouped_backward(
         g,
@@ -617,11 +619,11 @@ fn backward_direct(
             if let Some((dwt, accumulate)) = dwt {
                 win.pad(&x[b * img_in..][..img_in], pad);
                 transpose(gb, g.cout, g.pix(), dyt);
-                unsafe { direct::weight_grad(&win, pad, dyt, g.cout, dwt, accumulate) };
+                unsafe { padded_plane::weight_grad(&win, pad, dyt, g.cout, dwt, accumulate) };
             }
             if let Some(dxb) = dxb {
                 aw.pad(gb, pad);
-                unsafe { direct::forward(&aw, pad, &adjoint, g.cin, dxb.as_mut_ptr()) };
+                unsafe { padded_plane::forward(&aw, pad, &adjoint, g.cin, dxb.as_mut_ptr()) };
             }
         },
     );
@@ -635,8 +637,8 @@ fn backward_direct(
 
 /// The sizes [`lanes`] works with.
 #[cfg(target_arch = "x86_64")]
-fn plane(g: &Geom) -> lanes::Plane {
-    lanes::Plane { h: g.h, w: g.w, ho: g.ho, wo: g.wo, k: g.k, s: g.s, p: g.p }
+fn plane(g: &Geom) -> small_plane::Plane {
+    small_plane::Plane { h: g.h, w: g.w, ho: g.ho, wo: g.wo, k: g.k, s: g.s, p: g.p }
 }
 
 /// The output `[B, Cout, Ho, Wo]` on the small-plane kernels.
@@ -644,12 +646,12 @@ fn plane(g: &Geom) -> lanes::Plane {
 fn forward_lanes(x: &[f32], w: &[f32], g: &Geom) -> Vec<f32> {
     let _p = profile::scope("conv.fwd");
     let (bp, kk) = (g.b.div_ceil(8) * 8, g.k * g.k);
-    let xl = lanes::to_lanes(x, g.b, g.cin, g.h * g.w, bp);
-    let pairs = lanes::Pairs::forward(&plane(g));
+    let xl = small_plane::to_lanes(x, g.b, g.cin, g.h * g.w, bp);
+    let pairs = small_plane::Pairs::forward(&plane(g));
     // SAFETY: `lanes_fit` checked AVX2 and FMA; the pairs name positions of these planes and
     // the strides address w [cout, cin, k, k].
-    let yl = unsafe { lanes::positions(&xl, g.cin, bp, &pairs, w, (g.cin * kk, kk), g.cout) };
-    lanes::from_lanes(&yl, g.b, g.cout, g.pix(), bp)
+    let yl = unsafe { small_plane::positions(&xl, g.cin, bp, &pairs, w, (g.cin * kk, kk), g.cout) };
+    small_plane::from_lanes(&yl, g.b, g.cout, g.pix(), bp)
 }
 
 /// (∂w, ∂x) on the small-plane kernels, each as asked for.
@@ -664,17 +666,18 @@ fn backward_lanes(
 ) -> (Option<Vec<f32>>, Option<Vec<f32>>) {
     let _p = profile::scope("conv.bwd_lanes");
     let (bp, kk, pl) = (g.b.div_ceil(8) * 8, g.k * g.k, plane(g));
-    let dyl = lanes::to_lanes(grad, g.b, g.cout, g.pix(), bp);
+    let dyl = small_plane::to_lanes(grad, g.b, g.cout, g.pix(), bp);
     // SAFETY (both): `lanes_fit` checked AVX2, FMA and the input channels; the pairs name
     // positions of these planes and the strides address w [cout, cin, k, k].
     let dx = want_dx.then(|| {
-        let dxl =
-            unsafe { lanes::positions(&dyl, g.cout, bp, &lanes::Pairs::adjoint(&pl), w, (kk, g.cin * kk), g.cin) };
-        lanes::from_lanes(&dxl, g.b, g.cin, g.h * g.w, bp)
+        let dxl = unsafe {
+            small_plane::positions(&dyl, g.cout, bp, &small_plane::Pairs::adjoint(&pl), w, (kk, g.cin * kk), g.cin)
+        };
+        small_plane::from_lanes(&dxl, g.b, g.cin, g.h * g.w, bp)
     });
     let dw = want_dw.then(|| {
-        let xc = lanes::to_channels_last(x, g.b, g.cin, g.h * g.w);
-        unsafe { lanes::weight_grad(&dyl, g.cout, bp, &xc, g.b, g.cin, &lanes::Pairs::by_tap(&pl)) }
+        let xc = small_plane::to_channels_last(x, g.b, g.cin, g.h * g.w);
+        unsafe { small_plane::weight_grad(&dyl, g.cout, bp, &xc, g.b, g.cin, &small_plane::Pairs::by_tap(&pl)) }
     });
     (dw, dx)
 }

@@ -36,6 +36,7 @@ pub const KLEIN: [[f64; 3]; GROUP] = [[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0,
 
 /// `diag(signs)·r` for a row-major rotation `r`: its rows scaled by `signs` (one of [`KLEIN`]),
 /// exact in f32, so the turned rotations of a group are exactly one group.
+#[inline]
 pub fn klein_turn(r: &[f32; 9], signs: &[f64; 3]) -> [f32; 9] {
     std::array::from_fn(|i| r[i] * signs[i / 3] as f32)
 }

@@ -11,7 +11,7 @@
 //! clips with; [`Adam::step_scaled`] folds the clipping factor into the fused update.
 //!
 //! A layer may leave its weight's gradient as the two factors of an outer product instead of
-//! in the gradient store (the hyper-layer, [`crate::ops::outer`]): [`Adam::grad_norm_with`]
+//! in the gradient store (the hyper-layer, [`hyperpose_kernels::deferred_grad`]): [`Adam::grad_norm_with`]
 //! and [`Adam::step_with`] take those too, make each gradient element inside the update and
 //! move the weight exactly as the written-out gradient would.
 //!
@@ -29,9 +29,9 @@ use candle_core::backprop::GradStore;
 use candle_core::{CpuStorage, DType, Device, InplaceOp1, Layout, Result as CResult, Tensor, TensorId, Var};
 use rayon::prelude::*;
 
-use crate::error::{ModelError, Result};
-use crate::ops::adam_update::AdamCoeffs;
-use crate::ops::outer::OuterGrad;
+use hyperpose_kernels::adam_update::AdamCoeffs;
+use hyperpose_kernels::deferred_grad::OuterGrad;
+use hyperpose_model::error::{ModelError, Result};
 
 /// Adam's hyper-parameters.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -146,7 +146,7 @@ impl InplaceOp1 for OuterStep<'_> {
     fn cpu_fwd(&self, storage: &mut CpuStorage, layout: &Layout) -> CResult<()> {
         let p = param_slice(storage, layout)?;
         let (mut m, mut v) = (self.m.borrow_mut(), self.v.borrow_mut());
-        crate::ops::outer::adam_step(self.grad, p, &mut m, &mut v, &self.c)
+        hyperpose_kernels::deferred_grad::adam_step(self.grad, p, &mut m, &mut v, &self.c)
     }
 }
 
@@ -204,7 +204,7 @@ impl Adam {
     }
 
     /// [`Adam::grad_norm`] counting `deferred` too: the gradients that a layer left as
-    /// factors instead of in `grads` ([`crate::ops::outer`]), each given with its weight's
+    /// factors instead of in `grads` ([`hyperpose_kernels::deferred_grad`]), each given with its weight's
     /// [`TensorId`]; their squared norms come from the factors' Gram matrices.
     ///
     /// A deferred gradient whose norm passes f32's range counts as ∞ (only past it can an
@@ -226,17 +226,19 @@ impl Adam {
                 None => continue,
             };
             total += match var.device() {
-                Device::Cpu if g.dtype() == DType::F32 => crate::ops::storage::with_slice::<f32, _>(g, "adam", |gs| {
-                    // Eight accumulators (batch norm's `sum2`): one running sum waited on the
-                    // adder for each of the 7.7 M gradients, 4.8 ms of a step against 2.2 ms.
-                    let partial = |c: &[f32]| crate::ops::bn::sum2(c, c, |x, _| x * x);
-                    Ok(if gs.len() >= 2 * CHUNK {
-                        let parts: Vec<f64> = gs.par_chunks(CHUNK).map(partial).collect();
-                        parts.iter().sum::<f64>()
-                    } else {
-                        partial(gs)
-                    })
-                })?,
+                Device::Cpu if g.dtype() == DType::F32 => {
+                    hyperpose_kernels::storage::with_slice::<f32, _>(g, "adam", |gs| {
+                        // Eight accumulators (batch norm's `sum2`): one running sum waited on the
+                        // adder for each of the 7.7 M gradients, 4.8 ms of a step against 2.2 ms.
+                        let partial = |c: &[f32]| hyperpose_kernels::bn::sum2(c, c, |x, _| x * x);
+                        Ok(if gs.len() >= 2 * CHUNK {
+                            let parts: Vec<f64> = gs.par_chunks(CHUNK).map(partial).collect();
+                            parts.iter().sum::<f64>()
+                        } else {
+                            partial(gs)
+                        })
+                    })?
+                }
                 _ => g.to_dtype(DType::F64)?.sqr()?.sum_all()?.to_scalar::<f64>()?,
             };
         }
@@ -276,7 +278,7 @@ impl Adam {
             };
             match (mom, grad) {
                 (Moments::Cpu(m, v), Grad::Tensor(g)) => {
-                    crate::ops::storage::with_slice::<f32, _>(g, "adam", |gs| {
+                    hyperpose_kernels::storage::with_slice::<f32, _>(g, "adam", |gs| {
                         let op =
                             FusedStep { grad: gs, m: RefCell::new(&mut m[..]), v: RefCell::new(&mut v[..]), c: coeffs };
                         var.as_tensor().inplace_op1(&op)

@@ -16,9 +16,9 @@
 //!
 //! ```
 //! // The pool's size is fixed at its first use; whatever it is, the caller takes part.
-//! let threads = hyperpose_model::threads::elementwise_threads();
+//! let threads = hyperpose_kernels::threads::elementwise_threads();
 //! assert!(threads >= 1);
-//! assert_eq!(threads, hyperpose_model::threads::elementwise_threads());
+//! assert_eq!(threads, hyperpose_kernels::threads::elementwise_threads());
 //! ```
 
 /// candle's environment variable for its element-wise pool (the caller included).

@@ -8,7 +8,7 @@
 //! variable is read once, the first time a kernel asks; `auto` (or unset) detects.
 //!
 //! ```
-//! use hyperpose_model::simd;
+//! use hyperpose_kernels::simd;
 //! // On an x86-64 CPU with AVX2 and FMA (and without the variable) this is "avx2+fma".
 //! println!("the fused kernels use {}", simd::describe());
 //! if simd::portable() {

@@ -13,7 +13,7 @@
 //! - [`input_grad`], `dx = dy·w`, six images by sixteen columns, a little faster than `gemm`
 //!   (which again packs `w`).
 //! - [`outer_rows`], rows of the weight gradient `dyᵀ·x`, which Adam makes inside its update
-//!   instead of reading them from memory (`ops::outer`).
+//!   instead of reading them from memory (`deferred_grad`).
 //!
 //! Each sum is taken in a fixed order, so no result depends on the thread count.
 

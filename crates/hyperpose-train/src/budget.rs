@@ -17,10 +17,10 @@ use std::time::Instant;
 use hyperpose_data::Batch;
 
 use crate::bench::median;
-use crate::checkpoint::RunLock;
-use crate::config::TrainConfig;
-use crate::error::{ModelError, Result};
 use crate::train::{start_run, TrainOptions, Trainer};
+use hyperpose_model::checkpoint::RunLock;
+use hyperpose_model::config::TrainConfig;
+use hyperpose_model::error::{ModelError, Result};
 
 /// Fraction added to the probed step time when planning: the probe leaves out data
 /// loading, metrics lines and checkpoints (a few per cent of a step at 64×64 on 2 cores).
@@ -36,7 +36,7 @@ const DEFAULT_CHUNKS: u64 = 10;
 /// Seconds of `runs` training steps of `cfg`'s model (after one untimed warm-up step), on
 /// fixed pseudo-random images and uniform random labels.
 pub fn time_train_steps(cfg: &TrainConfig, runs: usize) -> Result<Vec<f64>> {
-    crate::alloc::tune_allocator();
+    hyperpose_kernels::alloc::tune_allocator();
     // The probe must not start a schedule that ends at once: iterations only sizes lr_at.
     let probe_cfg = TrainConfig { iterations: cfg.iterations.max(1_000_000), eval_every: 0, ..cfg.clone() };
     let mut trainer = Trainer::new(probe_cfg)?;
@@ -200,8 +200,8 @@ pub fn train_within(
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::checkpoint::STATE_FILE;
-    use crate::{HeadConfig, ModelConfig};
+    use hyperpose_model::checkpoint::STATE_FILE;
+    use hyperpose_model::{HeadConfig, ModelConfig};
 
     #[test]
     fn plans_fill_the_budget_with_a_margin() {

@@ -27,9 +27,9 @@ use candle_core::{CpuStorage, CustomOp3, Layout, Result as CResult, Shape, Tenso
 use rayon::prelude::*;
 
 use super::gemm::{self, SendPtr};
-use super::outer::{DeferredGrad, OuterGrad};
 use super::profile;
 use super::storage::with_slice;
+use crate::deferred_grad::{DeferredGrad, OuterGrad};
 
 /// Queries per chunk: the `[C×H]` hidden buffer (256 × 256 floats, 256 KB) stays in L2.
 pub const CHUNK: usize = 256;
@@ -472,7 +472,7 @@ struct LinearOp {
 #[cfg(target_arch = "x86_64")]
 const DX_ROWS: usize = 128;
 
-/// What [`LinearOp`]'s forward hands its AVX2 kernel (`super::skinny`): the images transposed
+/// What [`LinearOp`]'s forward hands its AVX2 kernel (`crate::hyper_linear`): the images transposed
 /// and padded, and the weight and bias as f32.
 #[cfg(target_arch = "x86_64")]
 struct Avx2Forward<'a> {
@@ -495,12 +495,12 @@ fn avx2_forward<'a, T: WithDType>(
     nb: usize,
     f: usize,
 ) -> Option<Avx2Forward<'a>> {
-    if nb < 3 || T::DTYPE != candle_core::DType::F32 || !super::skinny::available() {
+    if nb < 3 || T::DTYPE != candle_core::DType::F32 || !crate::hyper_linear::available() {
         return None;
     }
     // SAFETY: T is f32 (its DTYPE says so, checked above), so the slices are f32 slices.
     let f32s = |s: &'a [T]| unsafe { std::slice::from_raw_parts(s.as_ptr().cast::<f32>(), s.len()) };
-    let (xt, nbp) = super::skinny::transpose_padded(f32s(x), nb, f);
+    let (xt, nbp) = crate::hyper_linear::transpose_padded(f32s(x), nb, f);
     let (w, bias) = (f32s(w), f32s(bias));
     Some(Avx2Forward { xt, nbp, w, bias })
 }
@@ -523,7 +523,7 @@ impl LinearOp {
                 // and bias[n0..n0+len] are in bounds, and y[:, n0..n0+len] (row stride n) is
                 // written by this task only.
                 unsafe {
-                    super::skinny::forward(
+                    crate::hyper_linear::forward(
                         &k.xt,
                         nb,
                         k.nbp,
@@ -583,7 +583,7 @@ impl LinearOp {
         // ∂x by the AVX2 kernel where it applies (f32, AVX2 and FMA): gemm packs each block of
         // the weight before reading it, a second pass over the 38 MB.
         #[cfg(target_arch = "x86_64")]
-        let avx2_dx = want_dx && T::DTYPE == candle_core::DType::F32 && super::skinny::available();
+        let avx2_dx = want_dx && T::DTYPE == candle_core::DType::F32 && crate::hyper_linear::available();
         let partial_dx: Vec<Vec<T>> = db
             .par_chunks_mut(LINEAR_ROWS)
             .enumerate()
@@ -631,14 +631,14 @@ impl LinearOp {
                     let (dy, w) = (f32s(dy), f32s(w));
                     // SAFETY: as above, for the output.
                     let dxf = unsafe { std::slice::from_raw_parts_mut(dx.as_mut_ptr().cast::<f32>(), dx.len()) };
-                    let nbp = super::skinny::input_grad_stride(nb);
+                    let nbp = crate::hyper_linear::input_grad_stride(nb);
                     let mut dyt = vec![0.0f32; DX_ROWS * nbp];
                     for s0 in (0..len).step_by(DX_ROWS) {
                         let sl = DX_ROWS.min(len - s0);
-                        super::skinny::columns_as_rows(dy, nb, n, n0 + s0, sl, nbp, &mut dyt);
+                        crate::hyper_linear::columns_as_rows(dy, nb, n, n0 + s0, sl, nbp, &mut dyt);
                         let wb = &w[(n0 + s0) * f..(n0 + s0 + sl) * f];
                         // SAFETY: AVX2/FMA checked; dyt holds sl×nbp values, wb sl×f, dx nb×f.
-                        unsafe { super::skinny::input_grad(&dyt, nb, nbp, wb, sl, f, dxf, s0 > 0) };
+                        unsafe { crate::hyper_linear::input_grad(&dyt, nb, nbp, wb, sl, f, dxf, s0 > 0) };
                     }
                     return dx;
                 }

@@ -7,7 +7,7 @@ use candle_core::{CpuStorage, Device, Error, Layout, Result, Storage, Tensor, Wi
 use rayon::prelude::*;
 
 /// The elements of a contiguous tensor stored in `s` with layout `l`.
-pub(crate) fn cpu_slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [T]> {
+pub fn cpu_slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, op: &str) -> Result<&'a [T]> {
     let (a, b) = l
         .contiguous_offsets()
         .ok_or_else(|| Error::Msg(format!("{op}: the input of shape {:?} must be contiguous", l.shape().dims())))?;
@@ -15,7 +15,7 @@ pub(crate) fn cpu_slice<'a, T: WithDType>(s: &'a CpuStorage, l: &Layout, op: &st
 }
 
 /// Runs `f` on the elements of `t` (made contiguous first), which must be a CPU tensor of `T`.
-pub(crate) fn with_slice<T: WithDType, R>(t: &Tensor, op: &str, f: impl FnOnce(&[T]) -> Result<R>) -> Result<R> {
+pub fn with_slice<T: WithDType, R>(t: &Tensor, op: &str, f: impl FnOnce(&[T]) -> Result<R>) -> Result<R> {
     let t = t.contiguous()?;
     let (st, l) = t.storage_and_layout();
     match &*st {
@@ -25,14 +25,14 @@ pub(crate) fn with_slice<T: WithDType, R>(t: &Tensor, op: &str, f: impl FnOnce(&
 }
 
 /// A CPU tensor of `dims` holding `v`.
-pub(crate) fn from_vec<T: WithDType>(v: Vec<T>, dims: &[usize]) -> Result<Tensor> {
+pub fn from_vec<T: WithDType>(v: Vec<T>, dims: &[usize]) -> Result<Tensor> {
     Tensor::from_vec(v, dims, &Device::Cpu)
 }
 
 /// A vector of `n` elements built in parallel chunks of `chunk` elements by `f(index, chunk)`,
 /// which must write every element of its chunk (the buffer is not zeroed first: zeroing
 /// costs a pass over memory that these kernels would then overwrite).
-pub(crate) fn build_par<T: WithDType>(
+pub fn build_par<T: WithDType>(
     n: usize,
     chunk: usize,
     f: impl Fn(usize, &mut [MaybeUninit<T>]) + Sync + Send,
@@ -48,7 +48,7 @@ pub(crate) fn build_par<T: WithDType>(
 ///
 /// # Safety
 /// `f` must write all `n` elements behind the pointer.
-pub(crate) unsafe fn build_with<T: WithDType>(n: usize, f: impl FnOnce(*mut T)) -> Vec<T> {
+pub unsafe fn build_with<T: WithDType>(n: usize, f: impl FnOnce(*mut T)) -> Vec<T> {
     let mut v: Vec<T> = Vec::with_capacity(n);
     f(v.as_mut_ptr());
     v.set_len(n);
@@ -57,6 +57,6 @@ pub(crate) unsafe fn build_with<T: WithDType>(n: usize, f: impl FnOnce(*mut T)) 
 
 /// Zero of `T`.
 #[inline]
-pub(crate) fn zero<T: WithDType>() -> T {
+pub fn zero<T: WithDType>() -> T {
     T::from_f64(0.0)
 }

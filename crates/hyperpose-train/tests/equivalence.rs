@@ -24,8 +24,8 @@
 //! nothing.
 
 use hyperpose_data::{Batch, DataSource, Loader, LoaderConfig, Shape};
-use hyperpose_model::train::Trainer;
 use hyperpose_model::{BackboneKind, HeadConfig, Kernels, ModelConfig, Precision, TrainConfig};
+use hyperpose_train::train::Trainer;
 
 const ITERATIONS: usize = 200;
 /// Iterations of the f32 run: enough to show the curves do not part (the tight check over the
@@ -231,7 +231,7 @@ fn one_step_gradients_agree() {
             .rotations
             .iter()
             .enumerate()
-            .flat_map(|(k, gt)| hyperpose_model::train::make_queries(cfg.seed, 0, k, cfg.queries, gt, None))
+            .flat_map(|(k, gt)| hyperpose_model::queries::make_queries(cfg.seed, 0, k, cfg.queries, gt, None))
             .collect();
         let images = model.images_tensor(&b.images, b.batch_size, b.height, b.width).unwrap();
         // The head on fixed features, and the trunk, separately: which part disagrees.

@@ -1,7 +1,7 @@
 //! AVX2 kernels for a convolution of one f32 image at stride 1 or 2 whose output rows are a
 //! multiple of 8 pixels wide ([`Window::fits`]): ResNet-18's 3×3 convolutions of the first two
 //! stages at 64² input (16² and 8² planes) and its 7×7 stride-2 stem, the convolutions that go
-//! image by image (`ops::conv`). The input gradient runs at stride 1 with "same" padding only.
+//! image by image (`conv`). The input gradient runs at stride 1 with "same" padding only.
 //!
 //! im2col + `gemm` writes every input value nine times into a column matrix and `gemm` then
 //! copies that matrix once more into its packed panels. These kernels read the input where it
@@ -353,7 +353,7 @@ mod tests {
     /// `src [rows, cols]` transposed into `[cols, rows]`.
     fn transpose(src: &[f32], rows: usize, cols: usize, dst: &mut Vec<f32>) {
         dst.resize(rows * cols, 0.0);
-        crate::ops::skinny::columns_as_rows(src, rows, cols, 0, cols, rows, dst);
+        crate::hyper_linear::columns_as_rows(src, rows, cols, 0, cols, rows, dst);
     }
 
     /// A plain correlation in f64: `y [c_out, ho·wo]`.

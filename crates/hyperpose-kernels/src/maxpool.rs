@@ -4,7 +4,7 @@
 //! Each output's gradient goes to the one input its forward pass selected. Ties follow
 //! PyTorch's rule: the first maximum in row-major window order wins (a later equal value does
 //! not replace it), so a tied input gets the whole gradient and the others none — unlike
-//! [`crate::pool::max_pool2d`], which shares it; the totals agree. Parallel over image planes.
+//! `hyperpose_model::pool::max_pool2d`, which shares it; the totals agree. Parallel over image planes.
 
 use std::sync::Mutex;
 
@@ -12,8 +12,8 @@ use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp1, DType, Error, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::ops::profile;
-use crate::ops::storage::{cpu_slice, from_vec, with_slice, zero};
+use crate::profile;
+use crate::storage::{cpu_slice, from_vec, with_slice, zero};
 
 struct MaxPoolOp {
     kernel: usize,

@@ -1,12 +1,13 @@
-//! `cargo bench -p hyperpose-model`: the two figures of docs/performance.md as JSON lines
+//! `cargo bench -p hyperpose-train`: the two figures of docs/performance.md as JSON lines
 //! (the same code as `hyperpose bench density` and `hyperpose bench train-step`).
 //! Set `HYPERPOSE_BENCH=density`, `density-parts`, `density-kernels` (the per-pixel grid
 //! kernel against the sign-orbit kernel) or `train-step` to run one of them
 //! (`HYPERPOSE_QUERIES` sets the queries of `train-step`, default 4096).
 
 use candle_core::Device;
-use hyperpose_model::bench::{density, median, train_step, TrainStepBench};
+use hyperpose_model::bench::density;
 use hyperpose_model::{BackboneKind, HeadConfig};
+use hyperpose_train::bench::{median, train_step, TrainStepBench};
 
 fn main() {
     let which = std::env::var("HYPERPOSE_BENCH").unwrap_or_default();

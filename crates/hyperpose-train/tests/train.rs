@@ -4,8 +4,8 @@ use std::path::PathBuf;
 
 use hyperpose_data::{DataSource, Loader, LoaderConfig, Shape};
 use hyperpose_model::checkpoint::{CheckpointState, WEIGHTS_FILE};
-use hyperpose_model::train::{resume, train, TrainOptions, Trainer};
 use hyperpose_model::{BackboneKind, HeadConfig, Model, ModelConfig, TrainConfig};
+use hyperpose_train::train::{resume, train, TrainOptions, Trainer};
 
 fn tmp(name: &str) -> PathBuf {
     let d = std::env::temp_dir().join(format!("hyperpose-train-test-{}-{name}", std::process::id()));

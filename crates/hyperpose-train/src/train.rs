@@ -2,7 +2,7 @@
 //!
 //! A run folder holds `config.toml` (the effective configuration), `metrics.jsonl` (one JSON
 //! object per logged step: `step`, `loss` — the mean since the previous line —, `lr`,
-//! `seconds`) and the checkpoint files of [`crate::checkpoint`].
+//! `seconds`) and the checkpoint files of [`hyperpose_model::checkpoint`].
 //!
 //! # Determinism
 //!
@@ -15,7 +15,7 @@
 //!
 //! # Speed
 //!
-//! Call [`crate::fpenv::flush_subnormals`] and [`crate::alloc::tune_allocator`] once before
+//! Call [`hyperpose_kernels::fpenv::flush_subnormals`] and [`hyperpose_kernels::alloc::tune_allocator`] once before
 //! training, as the `hyperpose` binary does: a sharp model's gradients are full of subnormal
 //! floats, which take a CPU step from 0.09 s to 0.15 s when kept (docs/performance.md).
 //!
@@ -37,24 +37,23 @@ use std::time::Instant;
 
 use candle_core::{Device, Tensor};
 use hyperpose_data::{Batch, DataSource, Loader, LoaderConfig, Shape, Split};
-use nalgebra::{Matrix3, Rotation3};
-use rand::SeedableRng;
-use rand_chacha::ChaCha8Rng;
+use nalgebra::Rotation3;
 use serde::{Deserialize, Serialize};
 use so3_grid::HopfGrid;
 
 use crate::adam::{Adam, AdamConfig};
-use crate::checkpoint::{
+use hyperpose_kernels::deferred_grad::take_deferred;
+use hyperpose_kernels::profile;
+use hyperpose_model::checkpoint::{
     atomic_write, remove_leftovers, write_checkpoint, CheckpointState, RunLock, CONFIG_FILE, METRICS_FILE,
     OPTIMIZER_FILE, STATE_FILE, WEIGHTS_FILE,
 };
-use crate::config::{DataFormat, QueryMode, TrainConfig};
-use crate::error::{ModelError, Result};
-use crate::model::Model;
-use crate::ops::klein::{klein_turn, GROUP, KLEIN};
-use crate::ops::outer::take_deferred;
-use crate::ops::profile;
-use crate::params::read_safetensors;
+use hyperpose_model::config::{DataFormat, QueryMode, TrainConfig};
+use hyperpose_model::device::device_for;
+use hyperpose_model::error::{ModelError, Result};
+use hyperpose_model::params::read_safetensors;
+use hyperpose_model::queries::draw_queries;
+use hyperpose_model::Model;
 
 /// How a training call reports progress and when it stops.
 #[derive(Debug, Clone, Default)]
@@ -99,170 +98,6 @@ pub struct MetricsLine {
     pub lr: f64,
     /// Training seconds since the start of the run.
     pub seconds: f64,
-}
-
-/// Picks the device named in a configuration (`cpu` or `cuda`).
-///
-/// `cuda` fails with one line, never a panic: in a build without the `cuda` feature it says how
-/// to rebuild, and in a `cuda` build on a machine without a driver or a GPU it names what is
-/// missing (see [`cuda_device`]).
-pub fn device_for(name: &str) -> Result<Device> {
-    match name {
-        "cpu" => Ok(Device::Cpu),
-        "cuda" => cuda_device(0),
-        other => Err(ModelError::Invalid(format!("unknown device `{other}` (cpu or cuda)"))),
-    }
-}
-
-/// CUDA device `ordinal`, after checking that CUDA's libraries can be loaded.
-///
-/// cudarc opens libcuda, cuBLAS, cuBLASLt, cuRAND and NVRTC at their first use and panics when
-/// one is missing, deep inside the first kernel launch; checking them all here turns that into
-/// an error that says which library to put on `LD_LIBRARY_PATH`.
-#[cfg(feature = "cuda")]
-pub fn cuda_device(ordinal: usize) -> Result<Device> {
-    use candle_core::cuda_backend::cudarc;
-    let missing =
-        |what: &str, hint: &str| ModelError::Invalid(format!("no CUDA device found: {what} cannot be loaded ({hint})"));
-    // SAFETY: each check only dlopens the library by its usual names and closes it again.
-    unsafe {
-        if !cudarc::driver::sys::is_culib_present() {
-            return Err(missing("the NVIDIA driver library libcuda.so", "no NVIDIA driver on this machine?"));
-        }
-        let libraries = [
-            ("cuBLAS (libcublas.so.13)", cudarc::cublas::sys::is_culib_present()),
-            ("cuBLASLt (libcublasLt.so.13)", cudarc::cublaslt::sys::is_culib_present()),
-            ("cuRAND (libcurand.so.10)", cudarc::curand::sys::is_culib_present()),
-            ("NVRTC (libnvrtc.so.13)", cudarc::nvrtc::sys::is_culib_present()),
-        ];
-        if let Some((name, _)) = libraries.iter().find(|(_, present)| !present) {
-            return Err(missing(name, "add the folder that holds it to LD_LIBRARY_PATH; docs/gpu.md"));
-        }
-    }
-    // A driver without a usable GPU is an error from cuInit; anything cudarc still panics on
-    // (an older driver missing a symbol) is caught and reported the same way.
-    let hook = std::panic::take_hook();
-    std::panic::set_hook(Box::new(|_| {}));
-    let made = std::panic::catch_unwind(|| Device::new_cuda(ordinal));
-    std::panic::set_hook(hook);
-    match made {
-        Ok(Ok(device)) => Ok(device),
-        Ok(Err(e)) => Err(ModelError::Invalid(format!("no CUDA device found: CUDA device {ordinal}: {e}"))),
-        Err(panic) => {
-            let why = panic
-                .downcast_ref::<String>()
-                .map(String::as_str)
-                .or_else(|| panic.downcast_ref::<&str>().copied())
-                .unwrap_or("cudarc panicked");
-            Err(ModelError::Invalid(format!(
-                "no CUDA device found: CUDA device {ordinal}: {}",
-                why.lines().next().unwrap_or(why)
-            )))
-        }
-    }
-}
-
-/// Without the `cuda` feature there is no CUDA device: says how to build one in.
-#[cfg(not(feature = "cuda"))]
-pub fn cuda_device(_ordinal: usize) -> Result<Device> {
-    Err(ModelError::Invalid(
-        "this binary was built without CUDA: build it with `scripts/cuda-build` (or `cargo build --release \
-         -p hyperpose --features cuda`), see docs/gpu.md"
-            .into(),
-    ))
-}
-
-fn splitmix(mut z: u64) -> u64 {
-    z = z.wrapping_add(0x9E37_79B9_7F4A_7C15);
-    z = (z ^ (z >> 30)).wrapping_mul(0xBF58_476D_1CE4_E5B9);
-    z = (z ^ (z >> 27)).wrapping_mul(0x94D0_49BB_1331_11EB);
-    z ^ (z >> 31)
-}
-
-/// Seed of the query generator of image `b` in iteration `step`.
-pub fn query_seed(seed: u64, step: u64, b: usize) -> u64 {
-    splitmix(splitmix(splitmix(seed ^ 0x5155_4552_5953) ^ step) ^ b as u64)
-}
-
-fn rotation_from_f32(m: &[f32; 9]) -> Rotation3<f64> {
-    let m = Matrix3::from_row_slice(&m.map(|v| v as f64));
-    // Labels are checked rotations in f32; re-orthonormalise so that products stay on SO(3).
-    Rotation3::from_matrix_eps(&m, 1e-12, 20, Rotation3::identity())
-}
-
-/// The queries of one image: `q` rotations (uniform random, or the grid under a random
-/// rotation), all right-multiplied by `Q_lastᵀ R_gt` so that the last one is the ground
-/// truth (set to exactly `gt`).
-pub fn make_queries(
-    seed: u64,
-    step: u64,
-    b: usize,
-    q: usize,
-    gt: &[f32; 9],
-    grid: Option<&[Rotation3<f64>]>,
-) -> Vec<[f32; 9]> {
-    let mut rng = ChaCha8Rng::seed_from_u64(query_seed(seed, step, b));
-    let base: Vec<Rotation3<f64>> = match grid {
-        None => (0..q).map(|_| so3_grid::uniform_rotation(&mut rng)).collect(),
-        Some(g) => {
-            let s = so3_grid::uniform_rotation(&mut rng);
-            g.iter().map(|r| s * r).collect()
-        }
-    };
-    let r_gt = rotation_from_f32(gt);
-    let last = *base.last().expect("at least two queries");
-    let t = last.inverse() * r_gt;
-    let mut out: Vec<[f32; 9]> = base.iter().map(|r| so3_grid::to_row_major_f32(&(r * t))).collect();
-    *out.last_mut().expect("non-empty") = *gt;
-    out
-}
-
-/// A step's queries for the images whose ground truths are `rotations`, image after image, as
-/// `cfg.query_mode` says (`grid` is the rotated grid of [`QueryMode::Grid`]), and the number
-/// of Klein groups each image's queries begin with ([`Model::loss_klein`]).
-pub fn draw_queries(
-    cfg: &TrainConfig,
-    step: u64,
-    rotations: &[[f32; 9]],
-    grid: Option<&[Rotation3<f64>]>,
-) -> (Vec<[f32; 9]>, usize) {
-    let q = grid.map_or(cfg.queries, <[_]>::len);
-    let mut queries = Vec::with_capacity(rotations.len() * q);
-    for (b, gt) in rotations.iter().enumerate() {
-        match cfg.query_mode {
-            QueryMode::Klein => queries.extend(make_klein_queries(cfg.seed, step, b, q, gt)),
-            _ => queries.extend(make_queries(cfg.seed, step, b, q, gt, grid)),
-        }
-    }
-    let groups = if cfg.query_mode == QueryMode::Klein { klein_groups(q) } else { 0 };
-    (queries, groups)
-}
-
-/// Klein groups among `q` queries in [`QueryMode::Klein`]: as many as fit before the ground
-/// truth, which stands alone with zero to three more queries.
-pub fn klein_groups(q: usize) -> usize {
-    q.saturating_sub(1) / GROUP
-}
-
-/// The queries of one image in [`QueryMode::Klein`]: [`klein_groups`]`(q)` groups of four,
-/// query `4g + k` being `diag(KLEIN[k])·R_g` for a uniform random `R_g`, then the remaining
-/// uniform random queries, the last of them the ground truth (set to exactly `gt`). As in
-/// [`make_queries`], every drawn rotation is right-multiplied by `Q_lastᵀ R_gt`, which keeps
-/// them uniform and keeps the groups' structure (the rows are negated on the left).
-pub fn make_klein_queries(seed: u64, step: u64, b: usize, q: usize, gt: &[f32; 9]) -> Vec<[f32; 9]> {
-    let mut rng = ChaCha8Rng::seed_from_u64(query_seed(seed, step, b));
-    let groups = klein_groups(q);
-    let drawn: Vec<Rotation3<f64>> = (0..q - 3 * groups).map(|_| so3_grid::uniform_rotation(&mut rng)).collect();
-    let r_gt = rotation_from_f32(gt);
-    let t = drawn.last().expect("at least one query").inverse() * r_gt;
-    let mut out = Vec::with_capacity(q);
-    for r in &drawn[..groups] {
-        let base = so3_grid::to_row_major_f32(&(r * t));
-        out.extend(KLEIN.iter().map(|signs| klein_turn(&base, signs)));
-    }
-    out.extend(drawn[groups..].iter().map(|r| so3_grid::to_row_major_f32(&(r * t))));
-    *out.last_mut().expect("non-empty") = *gt;
-    out
 }
 
 fn data_source(cfg: &TrainConfig) -> Result<DataSource> {
@@ -346,7 +181,7 @@ pub struct Trainer {
     loader: Option<(u64, Loader)>,
     /// The hyper-layer's weight and the slot where its gradient is left as factors
     /// ([`Model::defer_hyper_weight_grad`]), taken after each backward pass.
-    deferred: Option<(candle_core::TensorId, crate::ops::outer::DeferredGrad)>,
+    deferred: Option<(candle_core::TensorId, hyperpose_kernels::deferred_grad::DeferredGrad)>,
 }
 
 impl Trainer {
@@ -460,7 +295,7 @@ impl Trainer {
     }
 
     /// Writes weights, optimiser state and `state.json` (the commit, see
-    /// [`crate::checkpoint`]) into `run_dir`. Refuses non-finite weights, so a checkpoint on
+    /// [`hyperpose_model::checkpoint`]) into `run_dir`. Refuses non-finite weights, so a checkpoint on
     /// disk is always usable.
     pub fn checkpoint(&self, run_dir: &Path) -> Result<()> {
         self.checkpoint_with(run_dir, 0.0, 0)
@@ -481,7 +316,7 @@ impl Trainer {
         let opt = self.adam.state_tensors()?;
         let save_weights = |path: &Path| self.model.save_weights(path);
         let save_moments = |path: &Path| {
-            crate::checkpoint::atomic_write_with(path, |tmp| {
+            hyperpose_model::checkpoint::atomic_write_with(path, |tmp| {
                 candle_core::safetensors::save(&opt, tmp)
                     .map_err(|e| ModelError::Safetensors { path: path.to_path_buf(), message: e.to_string() })
             })
@@ -817,8 +652,8 @@ mod tests {
     /// kernel's), after three steps with clipping on.
     #[test]
     fn deferred_weight_gradient_trains_as_the_dense_one() {
-        use crate::config::ModelConfig;
-        use crate::head::HeadConfig;
+        use hyperpose_model::config::ModelConfig;
+        use hyperpose_model::head::HeadConfig;
         let cfg = TrainConfig {
             model: ModelConfig { backbone_width: 8, head: HeadConfig::Hyper { hidden: 16 }, ..ModelConfig::default() },
             batch_size: 3,
@@ -830,7 +665,7 @@ mod tests {
             ..TrainConfig::default()
         };
         let mut deferred = Trainer::new(cfg.clone()).unwrap();
-        assert_eq!(deferred.deferred.is_some(), crate::ops::outer::fused_adam_available());
+        assert_eq!(deferred.deferred.is_some(), hyperpose_kernels::deferred_grad::fused_adam_available());
         let mut dense = Trainer::new(cfg.clone()).unwrap();
         dense.model = Model::new(&cfg.model, &Device::Cpu, cfg.seed).unwrap();
         dense.adam = Adam::new(dense.model.params().trainable(), AdamConfig::default()).unwrap();

@@ -3,13 +3,13 @@
 //! The hyper-layer's weight gradient is `∂w = dyᵀ·x`: 9.4 M values (38 MB) at the tuned
 //! settings, from only `16 × 36 864` output gradients and `16 × 256` inputs. Written out, it
 //! costs a pass to store, a pass for its norm and a pass for Adam to read, on top of the
-//! product itself (docs/performance.md). [`crate::ops::mlp::linear_deferred`] instead leaves
+//! product itself (docs/performance.md). [`crate::mlp::linear_deferred`] instead leaves
 //! the factors in a [`DeferredGrad`], and Adam makes each gradient element inside its update
 //! (`adam_step`); the norm that clipping and the fault check need follows from the two
 //! factors' Gram matrices, `‖dyᵀx‖² = Σ_bc (x xᵀ)_bc (dy dyᵀ)_bc`.
 //!
 //! ```
-//! use hyperpose_model::ops::outer::OuterGrad;
+//! use hyperpose_kernels::deferred_grad::OuterGrad;
 //! // dy [1×2], x [1×3]: ∂w = dyᵀ·x [2×3].
 //! let g = OuterGrad::new(vec![1.0, 2.0, 3.0], vec![1.0, -1.0], 1, 3, 2).unwrap();
 //! assert_eq!(g.to_dense(), vec![1.0, 2.0, 3.0, -1.0, -2.0, -3.0]);
@@ -55,8 +55,8 @@ impl OuterGrad {
             .map(|&(b, c)| {
                 let (xr, dyr) =
                     (|i: usize| &self.x[i * self.f..][..self.f], |i: usize| &self.dy[i * self.n..][..self.n]);
-                let gx = crate::ops::bn::sum2(xr(b), xr(c), |p, q| p * q);
-                let gy = crate::ops::bn::sum2(dyr(b), dyr(c), |p, q| p * q);
+                let gx = crate::bn::sum2(xr(b), xr(c), |p, q| p * q);
+                let gy = crate::bn::sum2(dyr(b), dyr(c), |p, q| p * q);
                 // Off the diagonal, (b, c) and (c, b) are equal terms.
                 if b == c {
                     gx * gy
@@ -81,7 +81,7 @@ impl OuterGrad {
     }
 }
 
-/// Where a [`crate::ops::mlp::linear_deferred`] layer leaves its weight's gradient during the
+/// Where a [`crate::mlp::linear_deferred`] layer leaves its weight's gradient during the
 /// backward pass, for the optimiser to take ([`DeferredGrad::take`]). Clones share the slot.
 /// A backward pass that finds the slot still full fails: the last pass's gradient was never
 /// taken, and the weight would silently not train.
@@ -116,7 +116,7 @@ impl DeferredGrad {
 const ROWS: usize = 48;
 
 /// Rows of the gradient made at a time: 24 rows of 256 are a 24 KB buffer, in L1, and
-/// four tiles of the AVX2 kernel (`ops::skinny::outer_rows`).
+/// four tiles of the AVX2 kernel (`hyper_linear::outer_rows`).
 const SUB_ROWS: usize = 24;
 
 /// Rows `j0..` of `g`'s dense form into `out` (whole rows), as [`OuterGrad::to_dense`];
@@ -124,14 +124,14 @@ const SUB_ROWS: usize = 24;
 fn outer_rows(g: &OuterGrad, j0: usize, out: &mut [f32], dyt: &mut Vec<f32>) {
     let (nb, f, n) = (g.nb, g.f, g.n);
     #[cfg(target_arch = "x86_64")]
-    if super::skinny::available() {
+    if crate::hyper_linear::available() {
         let rows = out.len() / f;
         // The kernel reads lanes 0..nb only, so the padding may hold anything.
         let nbp = nb.div_ceil(8) * 8;
         dyt.resize(rows * nbp, 0.0);
-        super::skinny::columns_as_rows(&g.dy, nb, n, j0, rows, nbp, dyt);
+        crate::hyper_linear::columns_as_rows(&g.dy, nb, n, j0, rows, nbp, dyt);
         // SAFETY: AVX2/FMA checked; dyt is rows×nbp, x nb×f (OuterGrad::new), out rows×f.
-        unsafe { super::skinny::outer_rows(dyt, nbp, &g.x, nb, f, out) };
+        unsafe { crate::hyper_linear::outer_rows(dyt, nbp, &g.x, nb, f, out) };
         return;
     }
     let _ = dyt;
@@ -143,7 +143,7 @@ fn outer_rows(g: &OuterGrad, j0: usize, out: &mut [f32], dyt: &mut Vec<f32>) {
 }
 
 /// The gradients that deferring layers left in `slots` (with their weights' ids, as
-/// [`crate::Adam::step_with`] takes them), leaving the slots empty.
+/// `hyperpose_train::Adam::step_with` takes them), leaving the slots empty.
 pub fn take_deferred<'a>(slots: impl IntoIterator<Item = &'a (TensorId, DeferredGrad)>) -> Vec<(TensorId, OuterGrad)> {
     slots.into_iter().filter_map(|(id, slot)| slot.take().map(|g| (*id, g))).collect()
 }
@@ -153,7 +153,7 @@ pub fn take_deferred<'a>(slots: impl IntoIterator<Item = &'a (TensorId, Deferred
 pub fn fused_adam_available() -> bool {
     #[cfg(target_arch = "x86_64")]
     {
-        super::skinny::available()
+        crate::hyper_linear::available()
     }
     #[cfg(not(target_arch = "x86_64"))]
     {
@@ -165,7 +165,7 @@ pub fn fused_adam_available() -> bool {
 /// in parallel over blocks of rows. Each element's gradient is made where it is used
 /// ([`OuterGrad::to_dense`]'s value) and updated as [`AdamCoeffs::update`] does, so the result
 /// is the dense step's to the bit, whatever the thread count.
-pub(crate) fn adam_step(
+pub fn adam_step(
     g: &OuterGrad,
     p: &mut [f32],
     m: &mut [f32],

@@ -18,7 +18,7 @@
 //! use std::hint::black_box;
 //! // On a thread of its own, so that the caller's floating-point state is left alone.
 //! let tiny = std::thread::spawn(|| {
-//!     let on = hyperpose_model::fpenv::flush_this_thread();
+//!     let on = hyperpose_kernels::fpenv::flush_this_thread();
 //!     (on, black_box(f32::MIN_POSITIVE) * black_box(0.3))
 //! })
 //! .join()

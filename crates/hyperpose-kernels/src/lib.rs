@@ -1,41 +1,75 @@
-//! Fused CPU kernels as candle custom ops with hand-written backward passes.
+//! # hyperpose-kernels
+//!
+//! **The fused CPU kernels as candle custom ops, and the process settings they want; nothing
+//! here knows of models, datasets or training.**
 //!
 //! candle 0.11 runs a ResNet training step on the CPU about 4× slower than PyTorch
 //! (reference §8): the convolution input gradient is a plain loop, elementwise ops run on
 //! one thread and gradients are computed for constants. The ops here keep candle's autograd
 //! (each is a `CustomOp` whose `bwd` returns the exact gradient) but do the arithmetic with
 //! im2col + `gemm` and multi-threaded fused loops. Each is checked against the candle op it
-//! replaces, in value and in gradient (finite differences in f64), in `tests/ops_trunk.rs`
-//! (convolution, batch norm, max pool) and `tests/ops_head.rs` (generated MLP, hyper-layer
-//! linear, IPDF dense layers).
+//! replaces, in value and in gradient (finite differences in f64), in hyperpose-model's
+//! `tests/ops_trunk.rs` (convolution, batch norm, max pool) and `tests/ops_head.rs` (generated
+//! MLP, hyper-layer linear, IPDF dense layers).
 //!
-//! [`outer`] is the exception to "the exact gradient in the store": the hyper-layer's weight
-//! gradient can be left as its two factors, for Adam to form inside its update.
+//! - the ops, one module per op they serve: [`conv`] (with its direct and small-plane AVX2
+//!   kernels), [`bn`], [`maxpool`], [`dense`] (IPDF's layers), [`mlp`] (the generated MLP and
+//!   the hyper-layer's linear, whose AVX2 products are in `hyper_linear`), [`klein`] (the
+//!   generated MLP on Klein-group queries);
+//! - [`deferred_grad`], the exception to "the exact gradient in the store": the hyper-layer's
+//!   weight gradient can be left as its two factors, for Adam to form inside its update;
+//! - [`profile`]: the per-op timing regions; [`simd`]: which instruction sets run;
+//! - [`alloc`], [`fpenv`] and [`threads`]: the allocator, float environment and thread
+//!   settings a training process wants.
 //!
 //! They apply to f32 and f64 tensors on the CPU when the model's [`Kernels`] is `Fused`; everywhere
 //! else (CUDA, [`Kernels::Candle`]) the layers use candle's own ops.
+//!
+//! ```
+//! use candle_core::{Device, Tensor};
+//! use hyperpose_kernels::{fused, Kernels};
+//!
+//! let x = Tensor::zeros((2, 3), candle_core::DType::F32, &Device::Cpu)?;
+//! assert!(fused(Kernels::Fused, &x));
+//! assert!(!fused(Kernels::Candle, &x));
+//! # Ok::<(), candle_core::Error>(())
+//! ```
+
+#![warn(missing_docs)]
 
 use candle_core::{CpuStorage, DType, Device, Layout, Tensor, WithDType};
 
-use crate::config::Kernels;
+use serde::{Deserialize, Serialize};
 
-pub(crate) mod adam_update;
+pub mod adam_update;
+pub mod alloc;
 pub mod bn;
 pub mod conv;
+pub mod deferred_grad;
 pub mod dense;
-#[cfg(target_arch = "x86_64")]
-mod direct;
+pub mod fpenv;
 pub(crate) mod gemm;
-pub mod klein;
 #[cfg(target_arch = "x86_64")]
-mod lanes;
+mod hyper_linear;
+pub mod klein;
 pub mod maxpool;
 pub mod mlp;
-pub mod outer;
 pub mod profile;
-#[cfg(target_arch = "x86_64")]
-mod skinny;
-pub(crate) mod storage;
+pub mod simd;
+pub mod storage;
+pub mod threads;
+
+/// The implementation of the network's layers.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Kernels {
+    /// HyperPose's fused CPU kernels (candle custom ops with hand-written backward passes)
+    /// where they apply — f32 or f64 on the CPU — and candle's ops elsewhere (e.g. CUDA).
+    #[default]
+    Fused,
+    /// candle's own ops everywhere (the reference path).
+    Candle,
+}
 
 /// Whether the fused CPU kernels apply to `t` under `kernels`.
 pub fn fused(kernels: Kernels, t: &Tensor) -> bool {

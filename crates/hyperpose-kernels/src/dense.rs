@@ -14,7 +14,7 @@
 //!
 //! ```
 //! use candle_core::{Device, Tensor};
-//! use hyperpose_model::ops::dense::dense;
+//! use hyperpose_kernels::dense::dense;
 //! let x = Tensor::new(&[[[1f32, 2.0], [3.0, -4.0]]], &Device::Cpu)?; // [B=1, Q=2, I=2]
 //! let w = Tensor::new(&[[1f32, 1.0]], &Device::Cpu)?; //               [O=1, I=2]
 //! let b = Tensor::new(&[[0.5f32]], &Device::Cpu)?; //                  [B=1, O=1]

@@ -14,8 +14,8 @@ use candle_core::backend::BackendStorage;
 use candle_core::{CpuStorage, CustomOp2, CustomOp3, DType, Error, Layout, Result, Shape, Tensor, WithDType};
 use rayon::prelude::*;
 
-use crate::ops::profile;
-use crate::ops::storage::{build_par, cpu_slice, from_vec, with_slice, zero};
+use crate::profile;
+use crate::storage::{build_par, cpu_slice, from_vec, with_slice, zero};
 
 /// Per-channel mean and (biased) variance.
 #[derive(Debug, Clone, Default)]
@@ -46,7 +46,7 @@ fn bcp(dims: &[usize]) -> Result<(usize, usize, usize)> {
 /// `Σ f(a[i], b[i])` in f64 with eight independent accumulators (a single running sum is
 /// bound by the latency of one addition per element).
 #[inline]
-pub(crate) fn sum2<T: WithDType>(a: &[T], b: &[T], f: impl Fn(f64, f64) -> f64) -> f64 {
+pub fn sum2<T: WithDType>(a: &[T], b: &[T], f: impl Fn(f64, f64) -> f64) -> f64 {
     let mut acc = [0.0f64; 8];
     let (ca, cb) = (a.chunks_exact(8), b.chunks_exact(8));
     let tail: f64 = ca.remainder().iter().zip(cb.remainder()).map(|(x, y)| f(x.to_f64(), y.to_f64())).sum();

@@ -4,7 +4,7 @@
 //! --profile` turns it on. Regions nest freely; each reports its own inclusive time.
 //!
 //! ```
-//! use hyperpose_model::ops::profile;
+//! use hyperpose_kernels::profile;
 //! profile::enable(true);
 //! {
 //!     let _g = profile::scope("example");

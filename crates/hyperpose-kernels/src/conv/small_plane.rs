@@ -30,7 +30,7 @@ use std::arch::x86_64::*;
 
 use rayon::prelude::*;
 
-use crate::ops::gemm::SendPtr;
+use crate::gemm::SendPtr;
 
 /// Output channels per tile of [`positions`] and [`weight_grad`].
 const R: usize = 6;
@@ -131,7 +131,7 @@ impl Pairs {
 /// Whether the CPU runs these kernels, and whether `c_in` input channels fill
 /// [`weight_grad`]'s tiles of eight lanes.
 pub(crate) fn fits(c_in: usize) -> bool {
-    c_in > 0 && c_in % 8 == 0 && super::skinny::available()
+    c_in > 0 && c_in % 8 == 0 && crate::hyper_linear::available()
 }
 
 /// `x [B, C, P]` as `[P, C, bp]`, images `B..bp` zero.
@@ -485,7 +485,7 @@ mod tests {
 
     #[test]
     fn forward_adjoint_and_weight_gradient_match_the_plain_sums() {
-        if !super::super::skinny::available() {
+        if !crate::hyper_linear::available() {
             return;
         }
         // Batches of 3 (padded to 8 lanes) and 21 (16 + 8); 13 output channels (6 + 6 + 1) and
