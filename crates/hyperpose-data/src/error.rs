@@ -131,8 +131,9 @@ impl DataError {
     }
 }
 
-/// Write `bytes` to `path` atomically ([`hyperpose_io::write_atomic`]: a sibling temporary
-/// file, fsynced and renamed), naming `path` in the error.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<(), DataError> {
-    hyperpose_io::write_atomic(path, bytes).map_err(|e| DataError::io(path, e))
+/// A failed atomic write ([`hyperpose_io::write_atomic`]) is an I/O error naming its file.
+impl From<hyperpose_io::WriteError> for DataError {
+    fn from(e: hyperpose_io::WriteError) -> Self {
+        DataError::Io { path: e.path, source: e.source }
+    }
 }

@@ -459,8 +459,8 @@ where
     let objects: Map<String, Value> =
         spec.shapes.iter().map(|&s| (s.name().to_string(), json!(symsol_symmetry(s)))).collect();
     let objects = serde_json::to_string_pretty(&Value::Object(objects)).expect("JSON");
-    crate::error::write_atomic(&tmp.path().join(OBJECTS), objects.as_bytes())?;
-    crate::error::write_atomic(&tmp.path().join(ANNOTATIONS), jsonl.as_bytes())?;
+    hyperpose_io::write_atomic(&tmp.path().join(OBJECTS), objects.as_bytes())?;
+    hyperpose_io::write_atomic(&tmp.path().join(ANNOTATIONS), jsonl.as_bytes())?;
     let tmp_path = tmp.keep();
     fs::rename(&tmp_path, out).map_err(|e| DataError::io(out, e))?;
     Ok(FolderSummary { dir: out.to_path_buf(), splits })

@@ -216,5 +216,5 @@ pub fn write_npz(path: &Path, arrays: &[(&str, &[u64], &[f32])]) -> Result<(), D
         }
         zip.finish().map_err(|e| zip_err(path, e))?;
     }
-    crate::error::write_atomic(path, buf.get_ref())
+    Ok(hyperpose_io::write_atomic(path, buf.get_ref())?)
 }

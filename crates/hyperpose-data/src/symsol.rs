@@ -995,11 +995,11 @@ where
     progress.finish();
 
     let info = serde_json::to_string_pretty(&dataset_info_json(&splits)).expect("JSON");
-    crate::error::write_atomic(&tmp.path().join("dataset_info.json"), info.as_bytes())?;
+    hyperpose_io::write_atomic(&tmp.path().join("dataset_info.json"), info.as_bytes())?;
     let features = serde_json::to_string_pretty(&features_json(spec.size)).expect("JSON");
-    crate::error::write_atomic(&tmp.path().join("features.json"), features.as_bytes())?;
+    hyperpose_io::write_atomic(&tmp.path().join("features.json"), features.as_bytes())?;
     let labels: String = Shape::ALL.iter().map(|s| format!("{}\n", s.name())).collect();
-    crate::error::write_atomic(&tmp.path().join("label_shape.labels.txt"), labels.as_bytes())?;
+    hyperpose_io::write_atomic(&tmp.path().join("label_shape.labels.txt"), labels.as_bytes())?;
 
     let tmp_path = tmp.keep();
     fs::rename(&tmp_path, &final_dir).map_err(|e| DataError::io(&final_dir, e))?;

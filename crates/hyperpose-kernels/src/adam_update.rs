@@ -33,25 +33,15 @@ impl AdamCoeffs {
         *p -= self.step * mi / (vi.sqrt() / self.bc2_sqrt + self.eps);
     }
 
-    /// [`AdamCoeffs::update`] on every element of `p`, `m`, `v` with gradients `g` (equal
-    /// lengths), on eight lanes where the CPU has AVX2: the same roundings (each operation is
-    /// IEEE-exact on either width), half the square roots and divisions of the baseline's four
-    /// lanes, which bounded the update of the hyper-layer once its gradient no longer came
-    /// from memory (`deferred_grad`).
-    #[inline]
-    pub fn update_slice(&self, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
-        #[cfg(target_arch = "x86_64")]
-        if crate::simd::avx2() {
-            // SAFETY: AVX2 was detected just above.
-            return unsafe { self.update_slice_avx2(p, m, v, g) };
-        }
-        self.update_slice_plain(p, m, v, g)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2")]
-    unsafe fn update_slice_avx2(&self, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32]) {
-        self.update_slice_plain(p, m, v, g)
+    crate::simd_versions! {
+        /// [`AdamCoeffs::update`] on every element of `p`, `m`, `v` with gradients `g` (equal
+        /// lengths), on eight lanes where the CPU has AVX2: the same roundings (each operation is
+        /// IEEE-exact on either width), half the square roots and divisions of the baseline's four
+        /// lanes, which bounded the update of the hyper-layer once its gradient no longer came
+        /// from memory (`deferred_grad`).
+        #[inline]
+        pub fn update_slice(&self, p: &mut [f32], m: &mut [f32], v: &mut [f32], g: &[f32])
+            = <AdamCoeffs>::update_slice_plain for ["avx2" if crate::simd::avx2]
     }
 
     #[inline(always)]

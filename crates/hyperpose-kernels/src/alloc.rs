@@ -2,9 +2,9 @@
 //!
 //! candle allocates and frees large tensors every step; with glibc's defaults the big ones
 //! are served by `mmap` and returned with `munmap`, so every step pays page faults and
-//! zeroing for hundreds of MB (measured: 1.69 s → 1.03 s per ResNet-18 step together with the
-//! fused Adam, reference §8). Disabling mmap for allocations and never trimming the heap
-//! keeps the memory in the process for reuse.
+//! zeroing for hundreds of MB (reference §8; the figure is in docs/performance.md, "Figures
+//! behind the kernels"). Disabling mmap for allocations and never trimming the heap keeps the
+//! memory in the process for reuse.
 
 /// Applies `M_MMAP_MAX = 0`, `M_TRIM_THRESHOLD = max`, `M_TOP_PAD = 256 MiB` (glibc on Linux
 /// only; elsewhere a no-op). Returns whether the settings were applied.

@@ -190,7 +190,7 @@ pub fn adam_step(
         |(buf, dyt), (i, ((p, m), v))| {
             // A few rows' gradient at a time into a buffer that stays in L1, then the update
             // over it: the products and the streaming update, interleaved in one tile,
-            // overlapped badly (12 ms against 8 for the update of a written-out gradient).
+            // overlapped badly (slower than the update of a written-out gradient).
             for (s, ((p, m), v)) in
                 p.chunks_mut(SUB_ROWS * f).zip(m.chunks_mut(SUB_ROWS * f)).zip(v.chunks_mut(SUB_ROWS * f)).enumerate()
             {

@@ -23,11 +23,10 @@
 //! # Ok::<(), candle_core::Error>(())
 //! ```
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result as CResult, Shape, Tensor, WithDType};
+use candle_core::{Result as CResult, Tensor, WithDType};
 use rayon::prelude::*;
 
 use super::gemm::{self, SendPtr};
-use super::profile;
 use super::storage::with_slice;
 
 /// Rows per chunk: a `[256 × 256]` output block (256 KB in f32) stays in L2.
@@ -200,32 +199,17 @@ impl DenseOp {
     }
 }
 
-impl super::Forward3 for DenseOp {
-    fn forward3<T: WithDType>(&self, a: &[T], b: &[T], c: &[T]) -> Vec<T> {
-        self.forward(a, b, c)
-    }
-}
+fused_op3!(DenseOp {
+    name: "fused-dense",
+    label: "fused dense",
+    regions: ("dense.fwd", "dense.bwd"),
+    shape: |op| (op.b, op.q, op.o),
+});
 
-impl CustomOp3 for DenseOp {
-    fn name(&self) -> &'static str {
-        "fused-dense"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let _g = profile::scope("dense.fwd");
-        let out = super::cpu_fwd3(self, "fused dense", [(s1, l1), (s2, l2), (s3, l3)])?;
-        Ok((out, Shape::from((self.b, self.q, self.o))))
-    }
-
-    fn bwd(
+impl DenseOp {
+    /// The backward pass that `CustomOp3::bwd` runs: the input tensors' gradients from the
+    /// output's.
+    fn tensor_backward(
         &self,
         x: &Tensor,
         w: &Tensor,
@@ -233,7 +217,6 @@ impl CustomOp3 for DenseOp {
         res: &Tensor,
         grad: &Tensor,
     ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let _g = profile::scope("dense.bwd");
         let want_dx = x.track_op();
         fn run<T: WithDType>(
             op: &DenseOp,

@@ -3,10 +3,9 @@
 //! Once a model is sharp, most of the queries of an image sit 87 or more nats below its
 //! peak, so their softmax probabilities, and the gradients that flow back from them through
 //! the head, are subnormal (below `f32::MIN_POSITIVE`, 1.2·10⁻³⁸). x86 cores compute FMAs
-//! on subnormal operands in microcode, tens of times slower than on normal ones. On this
-//! machine the matrix-multiply kernel's share of a training step grew from 28 % to 39 %
-//! over a 30-minute run, and the step from 0.09 s to 0.15 s (docs/experiments.md #58, #59).
-//! Flushing them costs nothing and changes only values that are within 10⁻³⁸ of zero.
+//! on subnormal operands in microcode, tens of times slower than on normal ones, so a training
+//! step slows down as the model sharpens (docs/performance.md, "Subnormal floats";
+//! docs/experiments.md #58–#60). Flushing them costs nothing and changes only values that are within 10⁻³⁸ of zero.
 //! TensorFlow does the same in its CPU thread pools.
 //!
 //! The flags (MXCSR's FTZ and DAZ on x86-64, FPCR's FZ on AArch64) belong to a thread, so

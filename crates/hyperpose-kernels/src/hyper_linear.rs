@@ -7,9 +7,9 @@
 //!   images keeps its twelve accumulators in registers, the images across the lanes, and sums
 //!   over `F` in order, one fused multiply-add at a time, as `gemm`'s microkernel does. On
 //!   whole 512-row blocks of three images or more that is `gemm`'s result to the bit (fewer
-//!   images and short blocks, which `gemm` sums in other orders, keep `gemm`). On a 2-core
-//!   AVX2 EPYC the forward went from 9.1 to 6.4 ms per training step, and with the prefetch
-//!   of the next tile's rows to 4.9 ms (docs/performance.md).
+//!   images and short blocks, which `gemm` sums in other orders, keep `gemm`). It and the
+//!   prefetch of the next tile's rows halve the forward's time (docs/performance.md,
+//!   "Figures behind the kernels").
 //! - [`input_grad`], `dx = dy·w`, six images by sixteen columns, a little faster than `gemm`
 //!   (which again packs `w`).
 //! - [`outer_rows`], rows of the weight gradient `dyᵀ·x`, which Adam makes inside its update

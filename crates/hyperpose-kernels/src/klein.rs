@@ -19,12 +19,11 @@
 
 use std::sync::Mutex;
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result as CResult, Shape, Tensor, WithDType};
+use candle_core::{Result as CResult, Tensor, WithDType};
 use rayon::prelude::*;
 
 use super::gemm;
 use super::mlp::{epilogue, gradients_from_a};
-use super::profile;
 use super::storage::with_slice;
 
 /// Queries per Klein group.
@@ -279,23 +278,10 @@ impl KleinMlpOp {
     }
 }
 
-/// `pre [4×h]`: the group's four pre-activations from its partial products `p` (the even
-/// class, then the odd ones of rows 0, 1, 2).
-fn combine<T: WithDType>(pre: &mut [T], p: [&[T]; 4]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if crate::simd::avx2() {
-            // SAFETY: the CPU supports AVX2, checked just above.
-            return unsafe { combine_avx2(pre, p) };
-        }
-    }
-    combine_generic(pre, p)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn combine_avx2<T: WithDType>(pre: &mut [T], p: [&[T]; 4]) {
-    combine_generic(pre, p)
+crate::simd_versions! {
+    /// `pre [4×h]`: the group's four pre-activations from its partial products `p` (the even
+    /// class, then the odd ones of rows 0, 1, 2).
+    fn combine<T: WithDType>(pre: &mut [T], p: [&[T]; 4]) = combine_generic for ["avx2" if crate::simd::avx2]
 }
 
 #[inline(always)]
@@ -317,31 +303,12 @@ fn combine_generic<T: WithDType>(pre: &mut [T], [p0, p1, p2, p3]: [&[T]; 4]) {
     }
 }
 
-/// For `n` groups (`g [4n]`, `mask [4n×h]`): `parts` (four blocks `stride` apart, each
-/// `[n×h]`) gets the per-class sums `Σ_k s_ck g_k M_k` of each group, and `bias_row` adds the
-/// even class's sum over the groups.
-fn split_gradients<T: WithDType>(g: &[T], mask: &[u8], h: usize, parts: &mut [T], stride: usize, bias_row: &mut [T]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if crate::simd::avx2() {
-            // SAFETY: the CPU supports AVX2, checked just above.
-            return unsafe { split_gradients_avx2(g, mask, h, parts, stride, bias_row) };
-        }
-    }
-    split_gradients_generic(g, mask, h, parts, stride, bias_row)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2")]
-unsafe fn split_gradients_avx2<T: WithDType>(
-    g: &[T],
-    mask: &[u8],
-    h: usize,
-    parts: &mut [T],
-    stride: usize,
-    bias_row: &mut [T],
-) {
-    split_gradients_generic(g, mask, h, parts, stride, bias_row)
+crate::simd_versions! {
+    /// For `n` groups (`g [4n]`, `mask [4n×h]`): `parts` (four blocks `stride` apart, each
+    /// `[n×h]`) gets the per-class sums `Σ_k s_ck g_k M_k` of each group, and `bias_row` adds the
+    /// even class's sum over the groups.
+    fn split_gradients<T: WithDType>(g: &[T], mask: &[u8], h: usize, parts: &mut [T], stride: usize, bias_row: &mut [T])
+        = split_gradients_generic for ["avx2" if crate::simd::avx2]
 }
 
 #[inline(always)]
@@ -382,32 +349,17 @@ fn split_gradients_generic<T: WithDType>(
     }
 }
 
-impl super::Forward3 for KleinMlpOp {
-    fn forward3<T: WithDType>(&self, a: &[T], b: &[T], c: &[T]) -> Vec<T> {
-        self.forward(a, b, c)
-    }
-}
+fused_op3!(KleinMlpOp {
+    name: "klein-generated-mlp",
+    label: "Klein generated MLP",
+    regions: ("head.fwd", "head.bwd"),
+    shape: |op| (op.b, GROUP * op.g),
+});
 
-impl CustomOp3 for KleinMlpOp {
-    fn name(&self) -> &'static str {
-        "klein-generated-mlp"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let _g = profile::scope("head.fwd");
-        let out = super::cpu_fwd3(self, "Klein generated MLP", [(s1, l1), (s2, l2), (s3, l3)])?;
-        Ok((out, Shape::from((self.b, GROUP * self.g))))
-    }
-
-    fn bwd(
+impl KleinMlpOp {
+    /// The backward pass that `CustomOp3::bwd` runs: the input tensors' gradients from the
+    /// output's.
+    fn tensor_backward(
         &self,
         w1: &Tensor,
         rest: &Tensor,
@@ -415,7 +367,6 @@ impl CustomOp3 for KleinMlpOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let _g = profile::scope("head.bwd");
         let guard = self.mask.lock().unwrap_or_else(|e| e.into_inner());
         let mask = guard
             .as_deref()

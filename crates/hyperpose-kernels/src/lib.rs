@@ -41,6 +41,63 @@ use candle_core::{CpuStorage, DType, Device, Layout, Tensor, WithDType};
 
 use serde::{Deserialize, Serialize};
 
+/// The candle side of a three-input fused op, written once for every such op: its `name`, a
+/// forward pass that hands the inputs' contiguous f32 or f64 values to the op's own
+/// `forward::<T>` inside a profile region and declares the output shape, and a backward pass
+/// that runs the op's own `tensor_backward` inside another region. The op itself then holds only its
+/// arithmetic: `forward`, `tensor_backward` and the sizes `shape` reads.
+macro_rules! fused_op3 {
+    ($op:ty {
+        name: $name:literal,
+        label: $label:literal,
+        regions: ($fwd:literal, $bwd:literal),
+        shape: |$this:ident| $shape:expr $(,)?
+    }) => {
+        impl $crate::Forward3 for $op {
+            fn forward3<T: candle_core::WithDType>(&self, a: &[T], b: &[T], c: &[T]) -> Vec<T> {
+                self.forward(a, b, c)
+            }
+        }
+
+        impl candle_core::CustomOp3 for $op {
+            fn name(&self) -> &'static str {
+                $name
+            }
+
+            fn cpu_fwd(
+                &self,
+                s1: &candle_core::CpuStorage,
+                l1: &candle_core::Layout,
+                s2: &candle_core::CpuStorage,
+                l2: &candle_core::Layout,
+                s3: &candle_core::CpuStorage,
+                l3: &candle_core::Layout,
+            ) -> candle_core::Result<(candle_core::CpuStorage, candle_core::Shape)> {
+                let _g = $crate::profile::scope($fwd);
+                let out = $crate::cpu_fwd3(self, $label, [(s1, l1), (s2, l2), (s3, l3)])?;
+                let $this = self;
+                Ok((out, candle_core::Shape::from($shape)))
+            }
+
+            fn bwd(
+                &self,
+                a: &candle_core::Tensor,
+                b: &candle_core::Tensor,
+                c: &candle_core::Tensor,
+                res: &candle_core::Tensor,
+                grad: &candle_core::Tensor,
+            ) -> candle_core::Result<(
+                Option<candle_core::Tensor>,
+                Option<candle_core::Tensor>,
+                Option<candle_core::Tensor>,
+            )> {
+                let _g = $crate::profile::scope($bwd);
+                self.tensor_backward(a, b, c, res, grad)
+            }
+        }
+    };
+}
+
 pub mod adam_update;
 pub mod alloc;
 pub mod bn;
@@ -77,7 +134,7 @@ pub fn fused(kernels: Kernels, t: &Tensor) -> bool {
 }
 
 /// The forward pass of a three-input fused op, generic over the float type, so that
-/// [`cpu_fwd3`] can do the f32/f64 dispatch once for every such op.
+/// [`cpu_fwd3`] can do the f32/f64 dispatch once for every such op (`fused_op3!`).
 pub(crate) trait Forward3 {
     /// The output values from the three inputs' contiguous values.
     fn forward3<T: WithDType>(&self, a: &[T], b: &[T], c: &[T]) -> Vec<T>;

@@ -59,9 +59,8 @@ impl MaxPoolOp {
                     let mut bv = xp[best];
                     for iy in y0..y1 {
                         for (ix, &v) in xp[iy * w + x0..iy * w + x1].iter().enumerate() {
-                            // Selects, not a branch: which input wins is data, and the branch
-                            // missed often enough to cost about 2 ms of a training step
-                            // (docs/performance.md).
+                            // Selects, not a branch: which input wins is data, and a branch
+                            // mispredicts on it (docs/performance.md, "Figures behind the kernels").
                             let gt = v > bv;
                             bv = if gt { v } else { bv };
                             best = if gt { iy * w + x0 + ix } else { best };

@@ -23,11 +23,10 @@
 
 use std::sync::Mutex;
 
-use candle_core::{CpuStorage, CustomOp3, Layout, Result as CResult, Shape, Tensor, WithDType};
+use candle_core::{Result as CResult, Tensor, WithDType};
 use rayon::prelude::*;
 
 use super::gemm::{self, SendPtr};
-use super::profile;
 use super::storage::with_slice;
 use crate::deferred_grad::{DeferredGrad, OuterGrad};
 
@@ -104,33 +103,11 @@ fn epilogue_generic<T: WithDType>(pre: &[T], b1: &[T], w2: &[T], b2: T, out: &mu
     }
 }
 
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx512f")]
-unsafe fn epilogue_avx512<T: WithDType>(pre: &[T], b1: &[T], w2: &[T], b2: T, out: &mut [T], mask: &mut [u8]) {
-    epilogue_generic(pre, b1, w2, b2, out, mask)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn epilogue_avx2<T: WithDType>(pre: &[T], b1: &[T], w2: &[T], b2: T, out: &mut [T], mask: &mut [u8]) {
-    epilogue_generic(pre, b1, w2, b2, out, mask)
-}
-
-/// Bias + ReLU + dot of each row of `pre` with the widest kernel the CPU has (also the Klein
-/// op's, `ops/klein.rs`).
-pub(super) fn epilogue<T: WithDType>(pre: &[T], b1: &[T], w2: &[T], b2: T, out: &mut [T], mask: &mut [u8]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if crate::simd::avx512f() {
-            // SAFETY: the CPU supports AVX-512F, checked just above.
-            return unsafe { epilogue_avx512(pre, b1, w2, b2, out, mask) };
-        }
-        if crate::simd::avx2_fma() {
-            // SAFETY: the CPU supports AVX2 and FMA, checked just above.
-            return unsafe { epilogue_avx2(pre, b1, w2, b2, out, mask) };
-        }
-    }
-    epilogue_generic(pre, b1, w2, b2, out, mask)
+crate::simd_versions! {
+    /// Bias + ReLU + dot of each row of `pre` with the widest kernel the CPU has (also the Klein
+    /// op's, `klein.rs`).
+    pub(super) fn epilogue<T: WithDType>(pre: &[T], b1: &[T], w2: &[T], b2: T, out: &mut [T], mask: &mut [u8])
+        = epilogue_generic for ["avx512f" if crate::simd::avx512f, "avx2,fma" if crate::simd::avx2_fma]
 }
 
 /// `dst = mask as T`, vectorisable.
@@ -337,32 +314,17 @@ pub(super) fn gradients_from_a<T: WithDType>(
     (dw1, drest)
 }
 
-impl super::Forward3 for GeneratedMlpOp {
-    fn forward3<T: WithDType>(&self, a: &[T], b: &[T], c: &[T]) -> Vec<T> {
-        self.forward(a, b, c)
-    }
-}
+fused_op3!(GeneratedMlpOp {
+    name: "fused-generated-mlp",
+    label: "fused generated MLP",
+    regions: ("head.fwd", "head.bwd"),
+    shape: |op| (op.b, op.q),
+});
 
-impl CustomOp3 for GeneratedMlpOp {
-    fn name(&self) -> &'static str {
-        "fused-generated-mlp"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let _g = profile::scope("head.fwd");
-        let out = super::cpu_fwd3(self, "fused generated MLP", [(s1, l1), (s2, l2), (s3, l3)])?;
-        Ok((out, Shape::from((self.b, self.q))))
-    }
-
-    fn bwd(
+impl GeneratedMlpOp {
+    /// The backward pass that `CustomOp3::bwd` runs: the input tensors' gradients from the
+    /// output's.
+    fn tensor_backward(
         &self,
         w1: &Tensor,
         rest: &Tensor,
@@ -370,7 +332,6 @@ impl CustomOp3 for GeneratedMlpOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let _g = profile::scope("head.bwd");
         let guard = self.mask.lock().unwrap_or_else(|e| e.into_inner());
         let mask = guard
             .as_deref()
@@ -679,32 +640,17 @@ impl LinearOp {
     }
 }
 
-impl super::Forward3 for LinearOp {
-    fn forward3<T: WithDType>(&self, a: &[T], b: &[T], c: &[T]) -> Vec<T> {
-        self.forward(a, b, c)
-    }
-}
+fused_op3!(LinearOp {
+    name: "fused-linear",
+    label: "fused linear",
+    regions: ("head.linear.fwd", "head.linear.bwd"),
+    shape: |op| (op.b, op.n),
+});
 
-impl CustomOp3 for LinearOp {
-    fn name(&self) -> &'static str {
-        "fused-linear"
-    }
-
-    fn cpu_fwd(
-        &self,
-        s1: &CpuStorage,
-        l1: &Layout,
-        s2: &CpuStorage,
-        l2: &Layout,
-        s3: &CpuStorage,
-        l3: &Layout,
-    ) -> CResult<(CpuStorage, Shape)> {
-        let _g = profile::scope("head.linear.fwd");
-        let out = super::cpu_fwd3(self, "fused linear", [(s1, l1), (s2, l2), (s3, l3)])?;
-        Ok((out, Shape::from((self.b, self.n))))
-    }
-
-    fn bwd(
+impl LinearOp {
+    /// The backward pass that `CustomOp3::bwd` runs: the input tensors' gradients from the
+    /// output's.
+    fn tensor_backward(
         &self,
         x: &Tensor,
         w: &Tensor,
@@ -712,7 +658,6 @@ impl CustomOp3 for LinearOp {
         _res: &Tensor,
         grad: &Tensor,
     ) -> CResult<(Option<Tensor>, Option<Tensor>, Option<Tensor>)> {
-        let _g = profile::scope("head.linear.bwd");
         let want_dx = x.track_op();
         // The weight's gradient is left as factors on f32 ([`linear_deferred`]).
         let defer = self.defer.as_ref().filter(|_| w.dtype() == candle_core::DType::F32);

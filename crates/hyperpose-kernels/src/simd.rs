@@ -115,6 +115,81 @@ pub fn describe() -> &'static str {
     }
 }
 
+/// One pattern for a kernel whose portable body the compiler vectorises well once it may use
+/// wider instructions: defines the function (or method) `$name` that runs `$body` compiled
+/// for the first listed instruction set that this module allows (its check, e.g.
+/// [`avx2_fma`]), else the portable build of the same body. Mark the body `#[inline(always)]`
+/// so that each build inlines it. The arithmetic is the body's in every build, so the results
+/// agree to the bit when the body does not rely on fused multiply-adds.
+///
+/// ```
+/// /// Σ x² over a slice.
+/// #[inline(always)]
+/// fn sum_squares_generic(x: &[f32]) -> f32 {
+///     x.iter().map(|v| v * v).sum()
+/// }
+///
+/// hyperpose_kernels::simd_versions! {
+///     /// Σ x², on AVX2 where the CPU has it.
+///     fn sum_squares(x: &[f32]) -> f32 = sum_squares_generic
+///         for ["avx2" if hyperpose_kernels::simd::avx2]
+/// }
+///
+/// assert_eq!(sum_squares(&[1.0, 2.0, 3.0]), 14.0);
+/// ```
+#[macro_export]
+macro_rules! simd_versions {
+    (
+        $(#[$meta:meta])*
+        $vis:vis fn $name:ident $(<$($g:ident : $b:path),+>)? ($($arg:ident : $ty:ty),* $(,)?) $(-> $ret:ty)?
+            = $body:ident for [$($feat:literal if $check:path),+ $(,)?]
+    ) => {
+        $(#[$meta])*
+        $vis fn $name $(<$($g: $b),+>)? ($($arg: $ty),*) $(-> $ret)? {
+            $crate::simd_versions!(@first [$(<$($g: $b),+>)?] ($($arg: $ty),*) [$(-> $ret)?]
+                { $body($($arg),*) } ($($arg),*) ; $($feat if $check),+);
+            $body($($arg),*)
+        }
+    };
+    (
+        $(#[$meta:meta])*
+        $vis:vis fn $name:ident(&self $(, $arg:ident : $ty:ty)* $(,)?) $(-> $ret:ty)?
+            = <$self_ty:ty>::$body:ident for [$($feat:literal if $check:path),+ $(,)?]
+    ) => {
+        $(#[$meta])*
+        $vis fn $name(&self $(, $arg: $ty)*) $(-> $ret)? {
+            $crate::simd_versions!(@first [] (this: &$self_ty $(, $arg: $ty)*) [$(-> $ret)?]
+                { <$self_ty>::$body(this $(, $arg)*) } (self $(, $arg)*) ; $($feat if $check),+);
+            self.$body($($arg),*)
+        }
+    };
+    // The builds in the order listed.
+    (@first [$($gen:tt)*] ($($params:tt)*) [$($ret:tt)*] {$($inner:tt)*} ($($call:tt)*) ;
+        $feat:literal if $check:path $(,)?) => {
+        $crate::simd_versions!(@one [$($gen)*] ($($params)*) [$($ret)*] {$($inner)*} ($($call)*) ; $feat if $check);
+    };
+    (@first [$($gen:tt)*] ($($params:tt)*) [$($ret:tt)*] {$($inner:tt)*} ($($call:tt)*) ;
+        $feat:literal if $check:path, $($rest:tt)+) => {
+        $crate::simd_versions!(@one [$($gen)*] ($($params)*) [$($ret)*] {$($inner)*} ($($call)*) ; $feat if $check);
+        $crate::simd_versions!(@first [$($gen)*] ($($params)*) [$($ret)*] {$($inner)*} ($($call)*) ; $($rest)+);
+    };
+    // The build for `$feat`, which returns when `$check()` allows it.
+    (@one [$($gen:tt)*] ($($params:tt)*) [$($ret:tt)*] {$($inner:tt)*} ($($call:tt)*) ;
+        $feat:literal if $check:path) => {
+        #[cfg(target_arch = "x86_64")]
+        {
+            if $check() {
+                #[target_feature(enable = $feat)]
+                unsafe fn variant $($gen)* ($($params)*) $($ret)* {
+                    $($inner)*
+                }
+                // SAFETY: the CPU has these instruction sets, checked just above.
+                return unsafe { variant($($call)*) };
+            }
+        }
+    };
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;

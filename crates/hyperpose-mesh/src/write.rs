@@ -92,7 +92,7 @@ pub fn write_obj(mesh: &Mesh, path: &Path) -> Result<(), MeshError> {
 }
 
 fn write_file(path: &Path, bytes: &[u8]) -> Result<(), MeshError> {
-    hyperpose_io::write_atomic(path, bytes).map_err(|e| MeshError::io(path, &e))
+    hyperpose_io::write_atomic(path, bytes).map_err(|e| MeshError::io(path, &e.source))
 }
 
 #[cfg(test)]

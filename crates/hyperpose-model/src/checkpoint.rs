@@ -77,7 +77,7 @@ fn stamped(run_dir: &Path, name: &str, step: u64) -> PathBuf {
 }
 
 /// Writes a complete checkpoint: each of `files` (a name from [`CHECKPOINT_FILES`] and a
-/// writer that writes the given path atomically, e.g. with [`atomic_write_with`]) under a
+/// writer that writes the given path atomically, e.g. with [`hyperpose_io::write_atomic_with`]) under a
 /// step-stamped name, then `state` (the commit), then the stamped files are renamed into
 /// place.
 pub fn write_checkpoint(run_dir: &Path, state: &CheckpointState, files: &[(&str, FileWriter<'_>)]) -> Result<()> {
@@ -137,28 +137,6 @@ fn sync_dir(dir: &Path) {
     }
 }
 
-/// Writes `path` atomically ([`hyperpose_io::write_atomic_with`]): `write` fills a temporary
-/// file next to it, which is then fsynced and renamed over `path`.
-pub fn atomic_write_with(path: &Path, write: impl FnOnce(&Path) -> Result<()>) -> Result<()> {
-    let mut failed = None;
-    let io = hyperpose_io::write_atomic_with(path, |tmp| {
-        write(tmp).map_err(|e| {
-            failed = Some(e);
-            std::io::Error::other("the writer failed")
-        })
-    });
-    match (failed, io) {
-        (Some(e), _) => Err(e),
-        (None, Err(e)) => Err(ModelError::io(path, e)),
-        (None, Ok(())) => Ok(()),
-    }
-}
-
-/// Writes `bytes` to `path` atomically.
-pub fn atomic_write(path: &Path, bytes: &[u8]) -> Result<()> {
-    hyperpose_io::write_atomic(path, bytes).map_err(|e| ModelError::io(path, e))
-}
-
 impl CheckpointState {
     /// Reads `state.json` of a run folder, first finishing a commit that an interrupted
     /// process left half done (see the module documentation), so that the weight files
@@ -177,7 +155,7 @@ impl CheckpointState {
         let path = run_dir.join(STATE_FILE);
         let text = serde_json::to_string_pretty(self)
             .map_err(|e| ModelError::Json { path: path.clone(), message: e.to_string() })?;
-        atomic_write(&path, text.as_bytes())
+        Ok(hyperpose_io::write_atomic(&path, text.as_bytes())?)
     }
 }
 
@@ -331,19 +309,19 @@ mod tests {
     #[test]
     fn half_done_commits_are_finished_and_uncommitted_files_ignored() {
         let d = dir("commit");
-        let w = |text: &'static str| move |p: &Path| atomic_write(p, text.as_bytes());
+        let w = |text: &'static str| move |p: &Path| Ok(hyperpose_io::write_atomic(p, text.as_bytes())?);
         let (w1, o1) = (w("weights 1"), w("moments 1"));
         write_checkpoint(&d, &state(1), &[(WEIGHTS_FILE, &w1), (OPTIMIZER_FILE, &o1)]).unwrap();
         assert_eq!(std::fs::read_to_string(d.join(WEIGHTS_FILE)).unwrap(), "weights 1");
         // Killed after the commit of step 2, before any rename.
-        atomic_write(&stamped(&d, WEIGHTS_FILE, 2), b"weights 2").unwrap();
-        atomic_write(&stamped(&d, OPTIMIZER_FILE, 2), b"moments 2").unwrap();
+        hyperpose_io::write_atomic(&stamped(&d, WEIGHTS_FILE, 2), b"weights 2").unwrap();
+        hyperpose_io::write_atomic(&stamped(&d, OPTIMIZER_FILE, 2), b"moments 2").unwrap();
         state(2).write(&d).unwrap();
         assert_eq!(CheckpointState::read(&d).unwrap().step, 2);
         assert_eq!(std::fs::read_to_string(d.join(WEIGHTS_FILE)).unwrap(), "weights 2");
         assert_eq!(std::fs::read_to_string(d.join(OPTIMIZER_FILE)).unwrap(), "moments 2");
         // Killed while writing step 3, before its commit.
-        atomic_write(&stamped(&d, WEIGHTS_FILE, 3), b"weights 3").unwrap();
+        hyperpose_io::write_atomic(&stamped(&d, WEIGHTS_FILE, 3), b"weights 3").unwrap();
         std::fs::write(d.join(format!(".{OPTIMIZER_FILE}.tmp12345")), b"half").unwrap();
         std::fs::write(d.join(format!("..{OPTIMIZER_FILE}.step-3.tmp12345")), b"half").unwrap();
         std::fs::write(d.join(".tmpAb12Cd"), b"half").unwrap();

@@ -54,8 +54,8 @@ pub struct ModelConfig {
 /// f32 is what every published number uses. f64 runs the same code — the fused kernels and
 /// candle's ops alike — in double precision: rounding then stays near 1e-16, so two
 /// implementations of the network can be compared over a whole training run to rounding
-/// level (hyperpose-train's `tests/equivalence.rs`), which f32 cannot show. It is 2–3× slower (ResNet-18 on
-/// 32² images, batch 4: 0.82 against ≈ 0.3 s per step) and takes twice the memory.
+/// level (hyperpose-train's `tests/equivalence.rs`), which f32 cannot show. It is slower
+/// (docs/performance.md, "Figures behind the kernels") and takes twice the memory.
 /// Evaluation on grids (densities, metrics, plots) always runs in f32.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Default, Serialize, Deserialize)]
 #[serde(rename_all = "lowercase")]

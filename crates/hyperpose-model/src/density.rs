@@ -102,22 +102,10 @@ impl PreparedImage {
     }
 }
 
-/// `out[r] = b2 + Σ_j relu(hid[r, j] + b1[j]) · w2[j]`.
-fn epilogue(hid: &[f32], b1: &[f32], w2: &[f32], b2: f32, out: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if hyperpose_kernels::simd::avx2_fma() {
-            // SAFETY: the CPU supports AVX2 and FMA, checked just above.
-            return unsafe { epilogue_avx2(hid, b1, w2, b2, out) };
-        }
-    }
-    epilogue_generic(hid, b1, w2, b2, out)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn epilogue_avx2(hid: &[f32], b1: &[f32], w2: &[f32], b2: f32, out: &mut [f32]) {
-    epilogue_generic(hid, b1, w2, b2, out)
+hyperpose_kernels::simd_versions! {
+    /// `out[r] = b2 + Σ_j relu(hid[r, j] + b1[j]) · w2[j]`.
+    fn epilogue(hid: &[f32], b1: &[f32], w2: &[f32], b2: f32, out: &mut [f32])
+        = epilogue_generic for ["avx2,fma" if hyperpose_kernels::simd::avx2_fma]
 }
 
 /// Lanes of independent partial sums: a single accumulator would serialise the row's 256
@@ -274,21 +262,10 @@ struct PixelBufs {
 }
 
 impl PixelCtx<'_> {
-    fn pixel(&self, p: usize, bufs: &mut PixelBufs, out: &mut [f32]) {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if hyperpose_kernels::simd::avx2_fma() {
-                // SAFETY: the CPU supports AVX2 and FMA, checked just above.
-                return unsafe { self.pixel_avx2(p, bufs, out) };
-            }
-        }
-        self.pixel_generic(p, bufs, out)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn pixel_avx2(&self, p: usize, bufs: &mut PixelBufs, out: &mut [f32]) {
-        self.pixel_generic(p, bufs, out)
+    hyperpose_kernels::simd_versions! {
+        /// [`PixelCtx::pixel_generic`], on AVX2 and FMA where the CPU has them.
+        fn pixel(&self, p: usize, bufs: &mut PixelBufs, out: &mut [f32])
+            = <PixelCtx<'_>>::pixel_generic for ["avx2,fma" if hyperpose_kernels::simd::avx2_fma]
     }
 
     /// All tilts of sphere pixel `p`: `out[t]` = logit of grid index `t·npix + p`.
@@ -577,22 +554,10 @@ struct OrbitBufs {
 type RowLogits = [[f32; 2]; 4];
 
 impl OrbitCtx<'_> {
-    /// Logits for the representative's tilts `0..ntilt/2` into `bufs.sums`.
-    fn orbit(&self, orbit: &Orbit, bufs: &mut OrbitBufs) {
-        #[cfg(target_arch = "x86_64")]
-        {
-            if hyperpose_kernels::simd::avx2_fma() {
-                // SAFETY: the CPU supports AVX2 and FMA, checked just above.
-                return unsafe { self.orbit_avx2(orbit, bufs) };
-            }
-        }
-        self.orbit_generic(orbit, bufs)
-    }
-
-    #[cfg(target_arch = "x86_64")]
-    #[target_feature(enable = "avx2,fma")]
-    unsafe fn orbit_avx2(&self, orbit: &Orbit, bufs: &mut OrbitBufs) {
-        self.orbit_generic(orbit, bufs)
+    hyperpose_kernels::simd_versions! {
+        /// Logits for the representative's tilts `0..ntilt/2` into `bufs.sums`.
+        fn orbit(&self, orbit: &Orbit, bufs: &mut OrbitBufs)
+            = <OrbitCtx<'_>>::orbit_generic for ["avx2,fma" if hyperpose_kernels::simd::avx2_fma]
     }
 
     #[inline(always)]

@@ -414,24 +414,12 @@ impl CpuEmbedding<'_> {
 /// Rows per inner block of [`positional_chunk`] (its sin/cos scratch stays in L1).
 const POS_BLOCK: usize = 64;
 
-/// Fast positional encoding of a chunk: the phases of a block of rows are one flat array, so
-/// the sin/cos loop vectorises; results are then scattered into the `[cos ×9, sin ×9]`
-/// (or `[sin, cos]`) layout.
-fn positional_chunk(freqs: &[f32], sin_first: bool, rotations: &[[f32; 9]], out: &mut [f32]) {
-    #[cfg(target_arch = "x86_64")]
-    {
-        if hyperpose_kernels::simd::avx2_fma() {
-            // SAFETY: the CPU supports AVX2 and FMA, checked just above.
-            return unsafe { positional_chunk_avx2(freqs, sin_first, rotations, out) };
-        }
-    }
-    positional_chunk_generic(freqs, sin_first, rotations, out)
-}
-
-#[cfg(target_arch = "x86_64")]
-#[target_feature(enable = "avx2,fma")]
-unsafe fn positional_chunk_avx2(freqs: &[f32], sin_first: bool, rotations: &[[f32; 9]], out: &mut [f32]) {
-    positional_chunk_generic(freqs, sin_first, rotations, out)
+hyperpose_kernels::simd_versions! {
+    /// Fast positional encoding of a chunk: the phases of a block of rows are one flat array, so
+    /// the sin/cos loop vectorises; results are then scattered into the `[cos ×9, sin ×9]`
+    /// (or `[sin, cos]`) layout.
+    fn positional_chunk(freqs: &[f32], sin_first: bool, rotations: &[[f32; 9]], out: &mut [f32])
+        = positional_chunk_generic for ["avx2,fma" if hyperpose_kernels::simd::avx2_fma]
 }
 
 #[inline(always)]

@@ -95,3 +95,10 @@ impl ModelError {
         ModelError::Io { path: path.into(), error: source }
     }
 }
+
+/// A failed atomic write ([`hyperpose_io::write_atomic`]) is an I/O error naming its file.
+impl From<hyperpose_io::WriteError> for ModelError {
+    fn from(e: hyperpose_io::WriteError) -> Self {
+        ModelError::io(e.path, e.source)
+    }
+}

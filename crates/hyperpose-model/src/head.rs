@@ -25,10 +25,10 @@
 use candle_core::{Result as CResult, Tensor, TensorId};
 use serde::{Deserialize, Serialize};
 
-use crate::config::Kernels;
 use crate::error::Result;
 use crate::params::{Init, ParamStore};
 use hyperpose_kernels::deferred_grad::DeferredGrad;
+use hyperpose_kernels::Kernels;
 
 /// Which head, and its sizes.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]

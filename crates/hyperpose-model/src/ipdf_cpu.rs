@@ -3,8 +3,8 @@
 //! IPDF's head is `Dense(w)(feature) + Dense(w)(embedding) → ReLU → (Dense(w) → ReLU)… →
 //! Dense(1)`. Over a grid, the feature term is one vector per image, so it folds into the
 //! first layer's bias; what remains per rotation is an `[E×w]` and several `[w×w]` products.
-//! Through candle's ops these ran at ≈ 16 GFLOP/s (the bias adds and ReLUs are separate
-//! single-threaded passes over `[chunk × w]`); here each chunk of rotations goes through
+//! Through candle's ops the bias adds and ReLUs are separate single-threaded passes over
+//! `[chunk × w]` (docs/performance.md, "Figures behind the kernels"); here each chunk of rotations goes through
 //! every layer with single-threaded `gemm` calls into two L2-resident buffers, with the bias
 //! and ReLU applied in place, and chunks run in parallel on rayon.
 

@@ -121,7 +121,7 @@ impl ParamStore {
     pub fn save(&self, path: &Path) -> Result<()> {
         let map: HashMap<String, Tensor> =
             self.entries.iter().map(|(n, p)| (n.clone(), p.var.as_tensor().clone())).collect();
-        crate::checkpoint::atomic_write_with(path, |tmp| {
+        hyperpose_io::write_atomic_with(path, |tmp| {
             candle_core::safetensors::save(&map, tmp)
                 .map_err(|e| ModelError::Safetensors { path: path.to_path_buf(), message: e.to_string() })
         })

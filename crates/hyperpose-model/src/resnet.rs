@@ -15,11 +15,11 @@ use std::path::Path;
 use candle_core::{DType, Result as CResult, Tensor, Var, D};
 use serde::{Deserialize, Serialize};
 
-use crate::config::Kernels;
 use crate::error::{ModelError, Result};
 use crate::params::{Init, ParamStore};
 use crate::pool::max_pool2d;
 use hyperpose_kernels as ops;
+use hyperpose_kernels::Kernels;
 
 /// Which ResNet.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]

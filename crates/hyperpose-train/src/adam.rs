@@ -228,8 +228,8 @@ impl Adam {
             total += match var.device() {
                 Device::Cpu if g.dtype() == DType::F32 => {
                     hyperpose_kernels::storage::with_slice::<f32, _>(g, "adam", |gs| {
-                        // Eight accumulators (batch norm's `sum2`): one running sum waited on the
-                        // adder for each of the 7.7 M gradients, 4.8 ms of a step against 2.2 ms.
+                        // Eight accumulators (batch norm's `sum2`): one running sum waits on the
+                        // adder's latency for each of the millions of gradients.
                         let partial = |c: &[f32]| hyperpose_kernels::bn::sum2(c, c, |x, _| x * x);
                         Ok(if gs.len() >= 2 * CHUNK {
                             let parts: Vec<f64> = gs.par_chunks(CHUNK).map(partial).collect();

@@ -17,7 +17,7 @@
 //!
 //! Call [`hyperpose_kernels::fpenv::flush_subnormals`] and [`hyperpose_kernels::alloc::tune_allocator`] once before
 //! training, as the `hyperpose` binary does: a sharp model's gradients are full of subnormal
-//! floats, which take a CPU step from 0.09 s to 0.15 s when kept (docs/performance.md).
+//! floats, which slow a CPU step down when kept (docs/performance.md, "Subnormal floats").
 //!
 //! # Faults
 //!
@@ -45,8 +45,8 @@ use crate::adam::{Adam, AdamConfig};
 use hyperpose_kernels::deferred_grad::take_deferred;
 use hyperpose_kernels::profile;
 use hyperpose_model::checkpoint::{
-    atomic_write, remove_leftovers, write_checkpoint, CheckpointState, RunLock, CONFIG_FILE, METRICS_FILE,
-    OPTIMIZER_FILE, STATE_FILE, WEIGHTS_FILE,
+    remove_leftovers, write_checkpoint, CheckpointState, RunLock, CONFIG_FILE, METRICS_FILE, OPTIMIZER_FILE,
+    STATE_FILE, WEIGHTS_FILE,
 };
 use hyperpose_model::config::{DataFormat, QueryMode, TrainConfig};
 use hyperpose_model::device::device_for;
@@ -316,7 +316,7 @@ impl Trainer {
         let opt = self.adam.state_tensors()?;
         let save_weights = |path: &Path| self.model.save_weights(path);
         let save_moments = |path: &Path| {
-            hyperpose_model::checkpoint::atomic_write_with(path, |tmp| {
+            hyperpose_io::write_atomic_with(path, |tmp| {
                 candle_core::safetensors::save(&opt, tmp)
                     .map_err(|e| ModelError::Safetensors { path: path.to_path_buf(), message: e.to_string() })
             })
@@ -537,8 +537,8 @@ pub fn start_run(cfg: TrainConfig, lock: &RunLock) -> Result<Trainer> {
     // dataset leaves no half-made run behind.
     t.loader = Some((t.step, open_loader(&t.cfg, t.step)?));
     remove_leftovers(run_dir)?;
-    atomic_write(&run_dir.join(CONFIG_FILE), t.cfg.to_toml().as_bytes())?;
-    atomic_write(&run_dir.join(METRICS_FILE), b"")?;
+    hyperpose_io::write_atomic(&run_dir.join(CONFIG_FILE), t.cfg.to_toml().as_bytes())?;
+    hyperpose_io::write_atomic(&run_dir.join(METRICS_FILE), b"")?;
     Ok(t)
 }
 
@@ -601,7 +601,7 @@ pub fn reopen_run(lock: &RunLock) -> Result<Trainer> {
             })
             .map(|l| format!("{l}\n"))
             .collect();
-        atomic_write(&metrics, kept.as_bytes())?;
+        hyperpose_io::write_atomic(&metrics, kept.as_bytes())?;
     }
     Ok(t)
 }

@@ -42,3 +42,10 @@ pub enum VizError {
 
 /// Result with [`VizError`].
 pub type Result<T, E = VizError> = std::result::Result<T, E>;
+
+/// A failed atomic write ([`hyperpose_io::write_atomic`]) is an I/O error naming its file.
+impl From<hyperpose_io::WriteError> for VizError {
+    fn from(e: hyperpose_io::WriteError) -> Self {
+        VizError::Io { path: e.path, source: e.source }
+    }
+}

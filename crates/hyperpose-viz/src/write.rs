@@ -23,19 +23,6 @@ impl Format {
     }
 }
 
-fn io(path: &Path) -> impl FnOnce(std::io::Error) -> VizError + '_ {
-    move |source| VizError::Io { path: path.to_path_buf(), source }
-}
-
-/// Writes `bytes` to `path` atomically ([`hyperpose_io::write_atomic`]): readers see the old
-/// file or the whole new one.
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    if path.file_name().is_none() {
-        return Err(VizError::Invalid(format!("{}: not a file name", path.display())));
-    }
-    hyperpose_io::write_atomic(path, bytes).map_err(io(path))
-}
-
 /// Encodes an RGBA image as an (opaque, RGB) PNG and writes it atomically.
 pub fn write_png(path: &Path, image: &image::RgbaImage) -> Result<()> {
     let rgb = image::DynamicImage::ImageRgba8(image.clone()).to_rgb8();
@@ -47,7 +34,7 @@ pub fn write_png(path: &Path, image: &image::RgbaImage) -> Result<()> {
     );
     rgb.write_with_encoder(encoder)
         .map_err(|e| VizError::Encode { path: path.to_path_buf(), message: e.to_string() })?;
-    write_atomic(path, &bytes)
+    Ok(hyperpose_io::write_atomic(path, &bytes)?)
 }
 
 /// A figure drawn from one display list, so that its PNG and SVG always agree.
@@ -72,7 +59,7 @@ pub trait Figure {
 
     /// Writes an SVG (atomically).
     fn to_svg(&self, path: &Path) -> Result<()> {
-        write_atomic(path, self.to_svg_string().as_bytes())
+        Ok(hyperpose_io::write_atomic(path, self.to_svg_string().as_bytes())?)
     }
 
     /// Writes a PNG or an SVG, as the file name's extension says.

@@ -107,11 +107,6 @@ pub fn check_grid_level(level: u32) -> Result<()> {
     Ok(())
 }
 
-/// Writes `bytes` to `path` through a sibling temporary file (fsynced, then renamed).
-pub fn write_atomic(path: &Path, bytes: &[u8]) -> Result<()> {
-    hyperpose_io::write_atomic(path, bytes).with_context(|| format!("cannot write {}", path.display()))
-}
-
 /// Fails early (before a long evaluation) if `path` cannot be written
 /// ([`hyperpose_io::check_output_path`]).
 pub fn check_output_path(path: &Path) -> Result<()> {

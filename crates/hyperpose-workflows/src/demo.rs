@@ -13,7 +13,8 @@ use std::fmt::Write as _;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use crate::common::{check_grid_level, write_atomic};
+use crate::common::check_grid_level;
+use hyperpose_io::write_atomic;
 
 /// The demo's settings ([`DemoConfig::new`] gives `hyperpose demo`'s defaults).
 ///

@@ -17,7 +17,7 @@ use std::time::Instant;
 
 use crate::common::{
     check_grid_level, check_output_path, data_format, data_source, load_predictor, parse_objects, progress_bar,
-    write_atomic, Selection,
+    Selection,
 };
 use hyperpose_model::predict::ModelDensity;
 
@@ -48,41 +48,66 @@ impl From<Likelihood> for LikelihoodMode {
 /// What to evaluate and how: `hyperpose eval`'s options ([`EvalRequest::new`] gives its
 /// defaults).
 #[derive(Debug, Clone)]
+#[cfg_attr(feature = "clap", derive(clap::Args))]
 pub struct EvalRequest {
-    /// Run folder written by `hyperpose train`.
+    /// Run folder written by `hyperpose train` (config, state.json, weights.safetensors).
+    #[cfg_attr(feature = "clap", arg(long))]
     pub checkpoint: PathBuf,
-    /// Dataset (SYMSOL, Pascal3D+, folder or BOP); `None`: held-out synthetic renders.
+    /// Dataset: SYMSOL (TFDS folder, raw folder or zip), a Pascal3D+ root, a folder with
+    /// annotations.jsonl, or a BOP dataset (say which with --data-format). Without it:
+    /// held-out synthetic renders.
+    #[cfg_attr(feature = "clap", arg(long))]
     pub data: Option<PathBuf>,
-    /// What `data` holds (`symsol`, `pascal3d`, `folder`, `bop`); `None`: folder when it
-    /// holds annotations.jsonl, else the run's format.
+    /// What --data holds: symsol, pascal3d, folder or bop. [default: folder when --data holds
+    /// annotations.jsonl, else the run's data_format]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub data_format: Option<String>,
-    /// `train`, `test`, or a BOP split folder's name.
+    /// Dataset split: train or test; for BOP also a split folder's name (test_primesense, …).
+    /// Pascal3D+'s test split is the common protocol's: VOC2012 val, easy objects only.
+    #[cfg_attr(feature = "clap", arg(long, default_value = "test"))]
     pub split: String,
-    /// Pascal3D+ classes (`all` or `car,chair`); `None`: the run's, else all.
+    /// Pascal3D+ classes: `all` or names such as `car,chair`. [default: the run's, else all]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub classes: Option<String>,
-    /// Folder object names or BOP ids; `None`: the run's when it trained on this kind of data.
+    /// Folder or BOP objects: names (folder) or ids such as `1,5` (BOP). [default: the run's,
+    /// else all]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub objects: Option<String>,
-    /// BOP's visible-fraction threshold; `None`: the run's, else 0.1.
+    /// BOP: keep object instances with at least this visible fraction. [default: the run's,
+    /// else 0.1]
+    #[cfg_attr(feature = "clap", arg(long, value_name = "FRACTION"))]
     pub min_visib: Option<f64>,
-    /// Grid level, 0 to 6.
+    /// Evaluation grid level, 0 to 6 (5: 2 359 296 rotations, the SYMSOL protocol).
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 5))]
     pub grid_level: u32,
-    /// Shapes (`symsol1`, `cube,cone`, …); `None`: the run's.
+    /// Shapes to evaluate (`symsol1`, `symsol2`, `all` or names such as `cube,cone`);
+    /// default: the shapes the run was trained on.
+    #[cfg_attr(feature = "clap", arg(long))]
     pub shapes: Option<String>,
-    /// At most this many images, in dataset order.
+    /// Evaluate at most this many images (in dataset order).
+    #[cfg_attr(feature = "clap", arg(long))]
     pub limit: Option<usize>,
-    /// Held-out synthetic renders per shape when there is no `data`.
+    /// Held-out synthetic renders per shape when no --data is given.
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 20))]
     pub synthetic_per_shape: usize,
-    /// Exact or nearest-grid log likelihood.
+    /// Log likelihood at the annotations themselves or at their nearest grid points.
+    #[cfg_attr(feature = "clap", arg(long, value_enum, default_value_t = Likelihood::Exact))]
     pub likelihood: Likelihood,
-    /// Refine the grid argmax by gradient ascent (IPDF: 100 steps of 1e-4).
+    /// Refine the grid argmax by gradient ascent on the logit (IPDF: 100 steps of 1e-4).
+    #[cfg_attr(feature = "clap", arg(long))]
     pub refine: bool,
     /// Draw the first N images with their densities into this folder (created).
+    #[cfg_attr(feature = "clap", arg(skip))]
     pub plots: Option<(PathBuf, usize)>,
-    /// `cpu` or `cuda`.
+    /// Device for the model: cpu or cuda (a `cuda` build; the grid's logsumexp and the
+    /// metrics stay on the CPU).
+    #[cfg_attr(feature = "clap", arg(long, default_value = "cpu"))]
     pub device: String,
-    /// The JSON report, written atomically at the end.
+    /// Output JSON file (written atomically at the end).
+    #[cfg_attr(feature = "clap", arg(long))]
     pub out: PathBuf,
-    /// No progress.
+    /// No progress bar and no table.
+    #[cfg_attr(feature = "clap", arg(long, short))]
     pub quiet: bool,
 }
 
@@ -294,7 +319,7 @@ pub fn evaluate(args: &EvalRequest) -> Result<Evaluation> {
     let json = serde_json::to_value(&out)?;
     let mut bytes = serde_json::to_vec_pretty(&json)?;
     bytes.push(b'\n');
-    write_atomic(&args.out, &bytes)?;
+    hyperpose_io::write_atomic(&args.out, &bytes)?;
     Ok(Evaluation { images: builder.len(), grid_size: evaluator.grid().len(), seconds, json, report })
 }
 

@@ -1,8 +1,6 @@
 //! `hyperpose grid`: write the HopfGrid as a NumPy array.
 
 use anyhow::{bail, Context, Result};
-use hyperpose_model::checkpoint::atomic_write_with;
-use hyperpose_model::ModelError;
 use so3_grid::{HopfGrid, MAX_LEVEL};
 use std::io::Write;
 use std::path::Path;
@@ -93,18 +91,17 @@ impl NpyFloat for f32 {
 /// write of the buffer itself (no per-element encoding): the level-5 grid's 170 MB then take
 /// about as long as copying the file.
 pub(crate) fn write_npy<T: NpyFloat>(path: &Path, n: usize, data: &[T], what: &str) -> Result<()> {
-    atomic_write_with(path, |tmp| {
-        let io = |e| ModelError::io(tmp, e);
-        let mut out = std::fs::File::create(tmp).map_err(io)?;
-        out.write_all(&npy_header(T::DESCR, n)).map_err(io)?;
+    hyperpose_io::write_atomic_with(path, |tmp| -> std::io::Result<()> {
+        let mut out = std::fs::File::create(tmp)?;
+        out.write_all(&npy_header(T::DESCR, n))?;
         if cfg!(target_endian = "little") {
-            out.write_all(bytemuck::cast_slice(data)).map_err(io)?;
+            out.write_all(bytemuck::cast_slice(data))?;
         } else {
             // .npy says little-endian; swap a chunk at a time.
             for chunk in data.chunks(1 << 16) {
                 let mut bytes: Vec<u8> = bytemuck::cast_slice(chunk).to_vec();
                 bytes.chunks_exact_mut(std::mem::size_of::<T>()).for_each(<[u8]>::reverse);
-                out.write_all(&bytes).map_err(io)?;
+                out.write_all(&bytes)?;
             }
         }
         Ok(())

@@ -14,72 +14,98 @@ use hyperpose_train::train::{
 /// A new run (`config`, flags, `out`) or the continuation of one (`resume`): `hyperpose
 /// train`'s options, every override `None` by default.
 #[derive(Debug, Clone, Default)]
+#[cfg_attr(feature = "clap", derive(clap::Args))]
 pub struct TrainRequest {
     /// TOML configuration (see configs/); flags below override it. Default: built-in defaults.
+    #[cfg_attr(feature = "clap", arg(long))]
     pub config: Option<PathBuf>,
     /// Dataset: a SYMSOL TFDS/raw folder or zip, a Pascal3D+ root, a folder with
     /// annotations.jsonl (your own objects) or a BOP dataset; say which with --data-format.
     /// Default: synthetic SYMSOL rendered on the fly.
+    #[cfg_attr(feature = "clap", arg(long))]
     pub data: Option<PathBuf>,
     /// What --data holds: symsol, pascal3d, folder or bop. [default: the config's; else folder
     /// when --data holds annotations.jsonl, otherwise symsol]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub data_format: Option<String>,
     /// Pascal3D+ classes to train on: `all` or names such as `car,chair`. [default: the
     /// config's, else all twelve]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub classes: Option<String>,
     /// Folder or BOP objects to train on: names (folder) or ids such as `1,5` (BOP).
     /// [default: the config's, else all]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub objects: Option<String>,
     /// BOP: the split folder to train on (train_pbr, train_real, …). [default: the config's,
     /// else the first of train_pbr, train_real, train, train_primesense]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub split: Option<String>,
     /// BOP: keep object instances with at least this visible fraction. [default: the
     /// config's, else 0.1]
+    #[cfg_attr(feature = "clap", arg(long, value_name = "FRACTION"))]
     pub min_visib: Option<f64>,
     /// Run folder to create (config, metrics.jsonl, checkpoints).
+    #[cfg_attr(feature = "clap", arg(long, conflicts_with = "resume"))]
     pub out: Option<PathBuf>,
     /// Continue the run in this folder from its last checkpoint (its saved config is used;
     /// --iterations may extend it).
+    #[cfg_attr(feature = "clap", arg(long))]
     pub resume: Option<PathBuf>,
     /// Training iterations. [default: the config's, else 20000]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub iterations: Option<u64>,
     /// Images per batch. [default: the config's, else 16]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub batch_size: Option<usize>,
     /// Square image size in pixels. [default: the config's, else 64]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub image_size: Option<usize>,
     /// Queries per image. [default: the config's, else 4096]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub queries: Option<usize>,
     /// Peak learning rate. [default: the config's, else 1e-4]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub lr: Option<f64>,
     /// Master seed. [default: the config's, else 0]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub seed: Option<u64>,
     /// Checkpoint every K iterations (0: only at the end). [default: the config's, else 1000]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub checkpoint_every: Option<u64>,
     /// Backbone: resnet18, resnet34, resnet50 or resnet101. [default: the config's, else resnet18]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub backbone: Option<String>,
     /// Head: hyper or ipdf (default sizes). [default: the config's, else hyper]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub head: Option<String>,
     /// Pretrained torchvision/timm ResNet weights (.safetensors) for the backbone.
+    #[cfg_attr(feature = "clap", arg(long))]
     pub backbone_weights: Option<PathBuf>,
     /// Turn each training image about the camera axis and its label with it: none,
     /// quarter-turns (0°, 90°, 180° or 270°: pixels move, none is resampled), uniform (any
     /// angle, bilinear) or uniform:D (at most D degrees either way). SYMSOL data only.
     /// [default: the config's, else none]
+    #[cfg_attr(feature = "clap", arg(long, value_name = "MODE"))]
     pub in_plane_rotation: Option<String>,
     /// Mirror half of the training images and their labels, before any turn: none, light
     /// (across the built-in renderer's light direction on screen: an exact render of the
     /// mirrored label, shading included) or line:D (across the line at D degrees from the
     /// image's x axis). SYMSOL data only. [default: the config's, else none]
+    #[cfg_attr(feature = "clap", arg(long, value_name = "MODE"))]
     pub mirror: Option<String>,
     /// Device: cpu or cuda (needs a build with `--features cuda`). [default: the config's, else cpu]
+    #[cfg_attr(feature = "clap", arg(long))]
     pub device: Option<String>,
     /// No progress bar or progress lines.
+    #[cfg_attr(feature = "clap", arg(long))]
     pub quiet: bool,
     /// Replace a run that --out already holds (its config, metrics and checkpoint are deleted).
+    #[cfg_attr(feature = "clap", arg(long, conflicts_with = "resume"))]
     pub force: bool,
     /// Time the parts of every iteration (data wait, queries, forward, backward, gradient
     /// norm, Adam, checkpoints, and the fused ops inside them) and print one JSON line per
     /// region at the end: `{"region", "seconds", "calls", "seconds_per_step", "share"}`.
+    #[cfg_attr(feature = "clap", arg(long))]
     pub profile: bool,
 }
 
@@ -231,7 +257,7 @@ pub fn train(args: &TrainRequest) -> anyhow::Result<TrainOutcome> {
             state.config.iterations = it;
             state.write(dir)?;
             let cfg_path = dir.join(hyperpose_model::checkpoint::CONFIG_FILE);
-            hyperpose_model::checkpoint::atomic_write(&cfg_path, state.config.to_toml().as_bytes())?;
+            hyperpose_io::write_atomic(&cfg_path, state.config.to_toml().as_bytes())?;
         }
         record_invocation(dir)?;
         (trainer.run(dir, &opts)?, dir)
@@ -306,5 +332,5 @@ pub fn record_invocation(run_dir: &std::path::Path) -> anyhow::Result<()> {
     }
     let mut bytes = serde_json::to_vec_pretty(&info)?;
     bytes.push(b'\n');
-    crate::common::write_atomic(&path, &bytes)
+    Ok(hyperpose_io::write_atomic(&path, &bytes)?)
 }

@@ -7,9 +7,9 @@
 //! and multiplied by one single-threaded gemm while it is in L2, images in parallel. An
 //! image's `[Cout, Ho·Wo]` output is already its NCHW slice, so nothing is transposed. The
 //! weight gradient is summed per fixed group of images and then over the groups in order, so
-//! the result does not depend on the thread count. Measured on the 2-core machine (gemm 0.19,
-//! AVX-512), the batched layout ran these layers' weight gradients, a reduction over 16 384
-//! columns for a `[32 × 147]` result, at 7–10 GFLOP/s; per image they run at 25–60.
+//! the result does not depend on the thread count. The batched layout runs these layers'
+//! weight gradients (a long reduction for a small result) at a fraction of the per-image
+//! speed (`hyperpose bench conv`; docs/performance.md, "Figures behind the kernels").
 //!
 //! **Batched**, for the small late layers: the batch is folded into the gemm's N dimension,
 //! so the column matrix is `[Cin·K·K, B·Ho·Wo]` and layer4 (2×2 outputs per image) is still
@@ -20,9 +20,8 @@
 //!
 //! **Direct**, for the 3×3 stride-1 convolutions of the first two stages and the stem in f32
 //! on an AVX2 CPU: `conv::padded_plane`'s kernels read the zero-padded image in place, with no
-//! column matrix, images in parallel as per image. On the 2-core AVX2 EPYC they run at 70–77 GFLOP/s on one
-//! core where `gemm` ran these shapes at 53–62 with its columns already in cache
-//! (docs/performance.md).
+//! column matrix, images in parallel as per image, faster than `gemm` on these shapes even
+//! with its columns already in cache (docs/performance.md, "Figures behind the kernels").
 //!
 //! The gemm layouts keep the forward pass's column matrices for the backward pass when they are small
 //! (16 MB in f32) and otherwise recompute them, and compute only the gradients whose
@@ -286,8 +285,8 @@ pub enum ConvLayout {
 
 /// Output pixels per image from which [`ConvLayout::Auto`] goes image by image: at 64² input
 /// that is the stem and the first two stages of a ResNet, whose batched gemms have a small
-/// `Cout` and a long `B·Ho·Wo` and run at a quarter of the per-image speed (the weight
-/// gradient's reduction over 16 384 columns at 7–10 GFLOP/s against 25–60).
+/// `Cout` and a long `B·Ho·Wo` and run their weight gradients at a fraction of the per-image
+/// speed (`hyperpose bench conv --layouts batched,per-image`).
 pub const PER_IMAGE_MIN_PIXELS: usize = 64;
 
 /// At most this many partial weight gradients (one per group of images) are summed.
@@ -334,9 +333,9 @@ enum Kernel {
     Batched,
 }
 
-/// Input pixels per image up to which [`ConvLayout::Auto`] takes the small-plane kernels. On
-/// the 2-core AVX2 EPYC they took ResNet-18's layer3 and layer4 3×3 convolutions (8×8 inputs
-/// and smaller) from 1.1–1.5 ms to 0.3–0.5 ms forward, but lost to the per-image gemm on
+/// Input pixels per image up to which [`ConvLayout::Auto`] takes the small-plane kernels. They
+/// win on ResNet-18's layer3 and layer4 3×3 convolutions (8×8 inputs and smaller;
+/// `hyperpose bench conv --layouts lanes,per-image`), but lose to the per-image gemm on
 /// layer2's strided 16×16 input, whose rearrangement into lanes reads across 16 images'
 /// planes, and on the 1×1 projections, where a pair per position leaves the loop overhead.
 pub const LANES_MAX_PIXELS: usize = 64;

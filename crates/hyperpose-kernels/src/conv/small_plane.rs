@@ -268,8 +268,8 @@ unsafe fn positions_channels(
     let rows = (n_out - r0).min(R);
     // The task's weights in the order the tiles read them, `[n_in, kk, R]`: six broadcasts
     // from one 24-byte run instead of six rows up to 9 KB apart, re-read at every position.
-    // Packing pays where the task reads its weights at many positions: layer3's 16 (0.51
-    // against 0.75 ms forward on two cores), not layer4's 4 (0.60 against 0.46 ms).
+    // Packing pays where the task reads its weights at many positions: layer3's 16, not
+    // layer4's 4 (docs/performance.md, "Figures behind the kernels").
     let pack_them = pairs.len() >= 8;
     let mut packed = vec![0.0f32; if pack_them { n_in * kk * R } else { 0 }];
     // Read along the weight's rows: a row's taps are adjacent, and its inputs too in the

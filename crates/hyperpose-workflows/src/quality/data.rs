@@ -8,7 +8,7 @@ use std::path::{Path, PathBuf};
 use std::time::Instant;
 
 use super::{EvalSplit, QualityConfig};
-use crate::common::write_atomic;
+use hyperpose_io::write_atomic;
 
 /// Name of the file that says which renders a data folder holds.
 const DATA_SPEC_FILE: &str = "hyperpose-quality-data.json";

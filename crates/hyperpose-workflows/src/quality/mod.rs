@@ -34,9 +34,10 @@ use so3_grid::HopfGrid;
 use std::path::{Path, PathBuf};
 use std::time::Instant;
 
-use crate::common::{check_grid_level, write_atomic};
+use crate::common::check_grid_level;
 use crate::eval::{EvalRequest, Likelihood};
 use data::{prepare_data, prepare_out};
+use hyperpose_io::write_atomic;
 use report::{machine, markdown, section, side_by_side, utc_now};
 
 /// Which benchmark.
@@ -151,57 +152,79 @@ pub fn parse_heads(spec: &str) -> Result<Vec<Head>> {
 /// The benchmark's options before the protocol fills them in (`hyperpose bench quality`'s
 /// flags; [`QualityRequest::default`] gives their defaults).
 #[derive(Debug, Clone)]
+#[cfg_attr(feature = "clap", derive(clap::Args))]
 pub struct QualityRequest {
     /// Which benchmark: SYMSOL I-lite (one model for five solids) or SYMSOL II-lite (one
     /// model per marked solid).
+    #[cfg_attr(feature = "clap", arg(long, value_enum, default_value_t = Suite::Symsol1))]
     pub suite: Suite,
     /// Heads to compare, one after the other with the same budget: `hyper`, `ipdf` or both.
+    #[cfg_attr(feature = "clap", arg(skip))]
     pub heads: Vec<Head>,
     /// Query embedding for every head (default: the paper's positional encoding for
     /// HyperPosePDF, IPDF's own 3-frequency form for IPDF).
+    #[cfg_attr(feature = "clap", arg(long, value_enum))]
     pub embedding: Option<EmbeddingChoice>,
     /// A training configuration (TOML) replacing the protocol's settings (learning rate,
     /// warm-up, queries, batch, backbone, embedding, head widths…); data, shapes, iterations
     /// and checkpointing stay the protocol's.
+    #[cfg_attr(feature = "clap", arg(long))]
     pub config: Option<PathBuf>,
     /// Wall-clock training budget per model, in minutes; the schedule is planned to end there.
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 20.0))]
     pub minutes: f64,
     /// Train exactly this many iterations per model (still stopped at the budget).
+    #[cfg_attr(feature = "clap", arg(long))]
     pub iterations: Option<u64>,
     /// Training renders per shape.
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 4000))]
     pub train_per_shape: usize,
     /// Test renders per shape (at least 50 for the published protocol).
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 50))]
     pub test_per_shape: usize,
     /// Seed of the training renders.
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 0))]
     pub train_seed: u64,
     /// Seed of the test renders (must differ from --train-seed).
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 1))]
     pub test_seed: u64,
-    /// Evaluate on a validation split instead of the test split: as many renders per shape
-    /// as the test split, from `validation_seed`, cached in a folder of their own. Choose
+    /// Evaluate on a validation split instead of the test split: as many renders per shape as
+    /// the test split, from --validation-seed, cached beside the training data. Choose
     /// settings with it; report the test split once per final configuration.
+    #[cfg_attr(feature = "clap", arg(long))]
     pub validation: bool,
-    /// Seed of the validation renders (must differ from the training and test seeds).
+    /// Seed of the validation renders (must differ from --train-seed and --test-seed).
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 2))]
     pub validation_seed: u64,
     /// Seed of the training runs (initialisation, data order, queries).
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 0))]
     pub seed: u64,
     /// Image side in pixels (renders and training); default 64, or the --config's.
+    #[cfg_attr(feature = "clap", arg(long))]
     pub image_size: Option<usize>,
     /// Evaluation grid level (5: the SYMSOL protocol's 2.36 M rotations).
+    #[cfg_attr(feature = "clap", arg(long, default_value_t = 5))]
     pub grid_level: u32,
     /// Where the renders are cached (reused when their specification matches); default
     /// `data/<suite>-lite-…` named by the specification (`OUT/data` with --smoke).
+    #[cfg_attr(feature = "clap", arg(long))]
     pub data_dir: Option<PathBuf>,
     /// Output folder: JSON, Markdown, plots/ and one run folder per model under runs/.
+    #[cfg_attr(feature = "clap", arg(long, default_value = "runs/quality"))]
     pub out: PathBuf,
     /// Replace an existing output folder.
+    #[cfg_attr(feature = "clap", arg(long))]
     pub force: bool,
     /// A check of the protocol, not a result: 20 iterations, 8 training and 2 test images
     /// per shape, 32×32, batch 4, 256 queries, level-2 grid.
+    #[cfg_attr(feature = "clap", arg(long))]
     pub smoke: bool,
     /// Print only the final summary.
+    #[cfg_attr(feature = "clap", arg(long, short))]
     pub quiet: bool,
     /// Time the parts of every training iteration and write them to each run folder's
     /// profile.jsonl (one line per region, as `hyperpose train --profile` prints).
+    #[cfg_attr(feature = "clap", arg(long))]
     pub profile: bool,
 }
 
