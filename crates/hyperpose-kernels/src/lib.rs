@@ -15,7 +15,7 @@
 //! - the ops, one module per op they serve: [`conv`] (with its direct and small-plane AVX2
 //!   kernels), [`bn`], [`maxpool`], [`dense`] (IPDF's layers), [`mlp`] (the generated MLP and
 //!   the hyper-layer's linear, whose AVX2 products are in `hyper_linear`), [`klein`] (the
-//!   generated MLP on Klein-group queries);
+//!   generated MLP on Klein-group queries), [`grid_mlp`] (the grid density's per-row arithmetic);
 //! - [`deferred_grad`], the exception to "the exact gradient in the store": the hyper-layer's
 //!   weight gradient can be left as its two factors, for Adam to form inside its update;
 //! - [`profile`]: the per-op timing regions; [`simd`]: which instruction sets run;
@@ -106,6 +106,7 @@ pub mod deferred_grad;
 pub mod dense;
 pub mod fpenv;
 pub(crate) mod gemm;
+pub mod grid_mlp;
 #[cfg(target_arch = "x86_64")]
 mod hyper_linear;
 pub mod klein;

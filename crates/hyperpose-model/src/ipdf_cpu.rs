@@ -10,8 +10,8 @@
 
 use rayon::prelude::*;
 
-use crate::density::gemm_row_major;
 use crate::embedding::CpuEmbedding;
+use hyperpose_kernels::grid_mlp::gemm_row_major;
 
 /// Rows per chunk: two `[CHUNK × 256]` buffers stay in L2.
 const CHUNK: usize = 256;
