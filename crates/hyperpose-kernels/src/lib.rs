@@ -1,7 +1,7 @@
 //! # hyperpose-kernels
 //!
 //! **The fused CPU kernels as candle custom ops, and the process settings they want; nothing
-//! here knows of models, datasets or training.**
+//! here knows of models or datasets.**
 //!
 //! candle 0.11 runs a ResNet training step on the CPU about 4× slower than PyTorch
 //! (reference §8): the convolution input gradient is a plain loop, elementwise ops run on
@@ -10,7 +10,7 @@
 //! im2col + `gemm` and multi-threaded fused loops. Each is checked against the candle op it
 //! replaces, in value and in gradient (finite differences in f64), in hyperpose-model's
 //! `tests/ops_trunk.rs` (convolution, batch norm, max pool) and `tests/ops_head.rs` (generated
-//! MLP, hyper-layer linear, IPDF dense layers).
+//! MLP, Klein groups, hyper-layer linear and its deferred gradient, IPDF dense layers).
 //!
 //! - the ops, one module per op they serve: [`conv`] (with its direct and small-plane AVX2
 //!   kernels), [`bn`], [`maxpool`], [`dense`] (IPDF's layers), [`mlp`] (the generated MLP and
@@ -18,6 +18,8 @@
 //!   generated MLP on Klein-group queries), [`grid_mlp`] (the grid density's per-row arithmetic);
 //! - [`deferred_grad`], the exception to "the exact gradient in the store": the hyper-layer's
 //!   weight gradient can be left as its two factors, for Adam to form inside its update;
+//! - [`adam_update`]: Adam's element and slice update, which the optimiser and the deferred
+//!   gradient share; [`storage`]: the CPU storages the kernels read and write;
 //! - [`profile`]: the per-op timing regions; [`simd`]: which instruction sets run;
 //! - [`alloc`], [`fpenv`] and [`threads`]: the allocator, float environment and thread
 //!   settings a training process wants.

@@ -388,7 +388,7 @@ const LINEAR_ROWS: usize = 512;
 /// bias' gradient through a reduction; here the gradients come out of gemms over blocks of
 /// `N` on rayon threads, in the weight's own layout, and `x` gets none when it is a constant.
 /// On f32, where the CPU has AVX2 and FMA, the forward and `x`'s gradient run AVX2 kernels
-/// instead (`ops/skinny.rs`).
+/// instead (`hyper_linear.rs`).
 pub fn linear(x: &Tensor, w: &Tensor, bias: &Tensor) -> CResult<Tensor> {
     linear_op(x, w, bias, None)
 }

@@ -20,6 +20,7 @@
 //!   the run folder's files; [`params`]: the parameter store; [`device`]: CPU or CUDA;
 //! - [`bench`]: timings of the grid densities;
 //! - [`density`]: the fused CPU kernel for a generated MLP over millions of rotations;
+//!   [`ipdf_cpu`]: IPDF's head over them; [`error`]: the error type;
 //! - [`predict`]: inference from a run folder ([`predict::Predictor`]): images in, log
 //!   densities over SO(3) out, preprocessed exactly as in training.
 //!

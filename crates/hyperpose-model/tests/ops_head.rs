@@ -1,5 +1,7 @@
-//! The fused generated-MLP op ([`hyperpose_kernels::mlp`]) against candle's ops: values
-//! (f32), gradients against candle's autograd (f32) and against finite differences (f64).
+//! The head's fused ops against candle's ops: the generated MLP ([`hyperpose_kernels::mlp`]),
+//! also on Klein-group queries, the hyper-layer's linear and its deferred gradient, and IPDF's
+//! dense layers: values (f32), gradients against candle's autograd (f32) and against finite
+//! differences (f64).
 
 use candle_core::{DType, Device, Tensor, Var};
 use hyperpose_kernels::mlp::{generated_mlp_logits, CHUNK};

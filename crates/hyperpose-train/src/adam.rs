@@ -252,7 +252,7 @@ impl Adam {
 
     /// [`Adam::step_scaled`] with the `deferred` gradients of [`Adam::grad_norm_with`] as
     /// well. On the CPU each deferred gradient element is made inside the update and never
-    /// stored (`ops::outer`); the step is the one its dense gradient would give.
+    /// stored ([`hyperpose_kernels::deferred_grad`]); the step is the one its dense gradient would give.
     pub fn step_with(
         &mut self,
         grads: &GradStore,

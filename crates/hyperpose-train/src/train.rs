@@ -195,7 +195,7 @@ impl Trainer {
             model.load_backbone_weights(w)?;
         }
         // The hyper-layer's 38 MB weight gradient, made inside Adam's update instead of written
-        // out, read for its norm and read again (ops::outer; docs/performance.md).
+        // out, read for its norm and read again (hyperpose_kernels::deferred_grad; docs/performance.md).
         let deferred = model.defer_hyper_weight_grad();
         let mut adam = Adam::new(model.params().trainable(), AdamConfig::default())?;
         adam.set_lr_scale("head.", cfg.head_lr_scale);

@@ -8,8 +8,9 @@
 //! timings of `hyperpose bench` ([`bench`]). Each takes a plain options struct whose
 //! defaults are the command's; the binary in `crates/hyperpose` only turns flags into those
 //! structs and prints what comes back. The numerical work lives in the crates below:
-//! `hyperpose-data` (datasets), `hyperpose-model` (the model, training and
-//! [`hyperpose_model::predict::Predictor`]), `hyperpose-metrics` and `hyperpose-viz`.
+//! `hyperpose-data` (datasets), `hyperpose-model` (the model and
+//! [`hyperpose_model::predict::Predictor`]), `hyperpose-train` (training),
+//! `hyperpose-kernels` (the CPU kernels), `hyperpose-metrics` and `hyperpose-viz`.
 //!
 //! ```
 //! use hyperpose_workflows::{eval, grid};

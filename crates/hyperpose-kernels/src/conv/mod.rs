@@ -634,7 +634,7 @@ fn backward_direct(
     (dw, dx)
 }
 
-/// The sizes [`lanes`] works with.
+/// The sizes [`small_plane`] works with.
 #[cfg(target_arch = "x86_64")]
 fn plane(g: &Geom) -> small_plane::Plane {
     small_plane::Plane { h: g.h, w: g.w, ho: g.ho, wo: g.wo, k: g.k, s: g.s, p: g.p }
