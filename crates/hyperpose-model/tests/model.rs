@@ -613,3 +613,33 @@ fn only_the_fused_f32_hyper_layer_defers_its_weight_gradient() {
         assert!(m.defer_hyper_weight_grad().is_none(), "{cfg:?}");
     }
 }
+
+#[test]
+fn a_model_saved_as_a_run_loads_with_the_same_outputs() {
+    let cfg = hyperpose_model::TrainConfig {
+        image_size: 32,
+        seed: 7,
+        model: small(HeadConfig::Hyper { hidden: 8 }, EmbeddingConfig::default()),
+        ..hyperpose_model::TrainConfig::default()
+    };
+    let model = Model::new(&cfg.model, &Device::Cpu, cfg.seed).unwrap();
+    let dir = tmp("save-run");
+    model.save_run(&dir, &cfg).unwrap();
+    let (back, back_cfg) = Model::load(&dir).unwrap();
+    assert_eq!((&back_cfg.model, back_cfg.seed, back_cfg.image_size), (&cfg.model, 7, 32));
+    let x = images(2, 32, 3);
+    let (a, b) = (model.features(&x).unwrap(), back.features(&x).unwrap());
+    let diff = (a - b).unwrap().abs().unwrap().max_all().unwrap().to_scalar::<f32>().unwrap();
+    assert_eq!(diff, 0.0);
+    // No optimiser state: the run folder is for inference, not for `--resume`.
+    assert!(!dir.join(hyperpose_model::checkpoint::OPTIMIZER_FILE).exists());
+    // A configuration of another architecture is refused before anything is written.
+    let other = hyperpose_model::TrainConfig {
+        model: small(HeadConfig::Hyper { hidden: 16 }, EmbeddingConfig::default()),
+        ..cfg
+    };
+    let elsewhere = std::env::temp_dir().join(format!("hyperpose-model-test-{}-save-run-other", std::process::id()));
+    let err = model.save_run(&elsewhere, &other).unwrap_err();
+    assert!(err.to_string().contains("not this model's"), "{err}");
+    assert!(!elsewhere.exists());
+}
