@@ -51,31 +51,7 @@ impl CpuMlp {
         let h = self.hidden();
         let c = emb.len() / e.max(1);
         assert!(self.w1.len() == e * h && hid.len() >= c * h, "gemm shapes");
-        // SAFETY: the pointers cover c×e, e×H and c×H row-major matrices (column stride 1,
-        // row stride = width), as the assertion above checks.
-        unsafe {
-            gemm::gemm(
-                c,
-                h,
-                e,
-                hid.as_mut_ptr(),
-                1,
-                h as isize,
-                false,
-                emb.as_ptr(),
-                1,
-                e as isize,
-                self.w1.as_ptr(),
-                1,
-                h as isize,
-                0.0f32,
-                1.0f32,
-                false,
-                false,
-                false,
-                gemm::Parallelism::None,
-            );
-        }
+        gemm_row_major(c, h, e, emb, e, &self.w1, hid);
     }
 }
 
