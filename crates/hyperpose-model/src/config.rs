@@ -199,6 +199,21 @@ pub struct TrainConfig {
     /// default, as in the paper): `queries`.
     #[serde(skip_serializing_if = "Option::is_none")]
     pub loss_queries: Option<usize>,
+    /// Of each image's drawn queries, this many are drawn near its ground truth instead of
+    /// uniformly ([`crate::queries::LocalQueries`]): `R_gt·Exp(σω)`, `ω` standard normal and
+    /// `σ` one of [`TrainConfig::local_scales_deg`]; in `query_mode = "klein"` they are the
+    /// bases of as many Klein groups. The loss then weighs every query by the density it was
+    /// drawn from (importance sampling of the normaliser), so it still estimates
+    /// `−log p(R_gt)`. Why a knob: with `N` uniform queries the ground truth's own term caps
+    /// the loss at a density of `N/π²` (queries about 12° apart at 1024) and nothing drives a
+    /// peak narrower than that; queries near the ground truth measure the peak's own width
+    /// (docs/experiments.md, #111). 0 (the default, as in the paper): all uniform.
+    #[serde(skip_serializing_if = "is_zero")]
+    pub local_queries: usize,
+    /// The scales `σ` in degrees that [`TrainConfig::local_queries`] are drawn at, one chosen
+    /// uniformly per query (the proposal is their equal mixture).
+    #[serde(skip_serializing_if = "is_default_local_scales")]
+    pub local_scales_deg: Vec<f64>,
     /// Turn each training image about the camera axis, its label with it
     /// ([`hyperpose_data::augment`]): `"none"`, `"quarter-turns"` (0°, 90°, 180° or 270°, no
     /// resampling), `"uniform"` (any angle, bilinear) or `"uniform:D"` (at most D degrees
@@ -231,6 +246,18 @@ pub struct TrainConfig {
     /// BOP data: keep object instances with at least this visible fraction (`visib_fract`).
     #[serde(skip_serializing_if = "is_default_visib")]
     pub min_visib_fract: f64,
+}
+
+/// [`TrainConfig::local_scales_deg`]'s default: from below the paper's sharpest spread
+/// (0.5°–3°) to the spacing of 1024 uniform queries (about 12°).
+pub const DEFAULT_LOCAL_SCALES_DEG: [f64; 3] = [1.5, 4.0, 10.0];
+
+fn is_zero(v: &usize) -> bool {
+    *v == 0
+}
+
+fn is_default_local_scales(v: &[f64]) -> bool {
+    v == DEFAULT_LOCAL_SCALES_DEG
 }
 
 /// BOP's usual threshold of visibility, [`TrainConfig::min_visib_fract`]'s default.
@@ -353,6 +380,8 @@ impl Default for TrainConfig {
             head_lr_scale: 1.0,
             shape_repeats: BTreeMap::new(),
             loss_queries: None,
+            local_queries: 0,
+            local_scales_deg: DEFAULT_LOCAL_SCALES_DEG.to_vec(),
             in_plane_rotation: InPlaneRotation::None,
             mirror: Mirror::None,
             objects: Vec::new(),
@@ -422,6 +451,31 @@ impl TrainConfig {
             if m < self.queries {
                 return bad(format!("loss_queries must be at least queries ({}), got {m}", self.queries));
             }
+        }
+        if self.local_queries > 0 {
+            if self.query_mode == QueryMode::Grid {
+                return bad("local_queries applies to query_mode = \"random\" or \"klein\" only".into());
+            }
+            if self.loss_queries.is_some() {
+                return bad("local_queries and loss_queries both lift the loss's cap; set one of them".into());
+            }
+            let most = match self.query_mode {
+                QueryMode::Klein => crate::queries::klein_groups(self.queries),
+                _ => self.queries - 1,
+            };
+            if self.local_queries > most {
+                return bad(format!(
+                    "local_queries must be at most {most} with {} queries in query_mode = \"{}\", got {}",
+                    self.queries,
+                    if self.query_mode == QueryMode::Klein { "klein" } else { "random" },
+                    self.local_queries
+                ));
+            }
+        }
+        if self.local_scales_deg.is_empty()
+            || self.local_scales_deg.iter().any(|s| !(s.is_finite() && *s > 0.0 && *s <= 45.0))
+        {
+            return bad(format!("local_scales_deg must list scales in (0°, 45°], got {:?}", self.local_scales_deg));
         }
         if self.in_plane_rotation != InPlaneRotation::None && self.data_format != DataFormat::Symsol {
             // Pascal3D+'s labels are object-to-camera in its own frame; a turn would need
@@ -658,6 +712,37 @@ mod tests {
         assert!(e.contains("shape_repeats.cube is 1001, above the limit of 1000"), "{e}");
         let e = TrainConfig::from_toml("data_format = \"pascal3d\"\n[shape_repeats]\ncube = 2\n", p).unwrap_err();
         assert!(e.to_string().contains("SYMSOL data only"), "{e}");
+    }
+
+    #[test]
+    fn local_queries_parse_validate_and_round_trip() {
+        let p = Path::new("n.toml");
+        let text = "query_mode = \"klein\"\nqueries = 1024\nlocal_queries = 32\nlocal_scales_deg = [2.0, 8.0]\n";
+        let cfg = TrainConfig::from_toml(text, p).unwrap();
+        assert_eq!((cfg.local_queries, cfg.local_scales_deg.clone()), (32, vec![2.0, 8.0]));
+        assert_eq!(TrainConfig::from_toml(&cfg.to_toml(), p).unwrap(), cfg);
+        // Configs without them write nothing, so their saved config.toml is unchanged.
+        let plain = TrainConfig::default().to_toml();
+        assert!(!plain.contains("local_queries") && !plain.contains("local_scales_deg"), "{plain}");
+        let e = TrainConfig::from_toml("query_mode = \"klein\"\nqueries = 1024\nlocal_queries = 256\n", p).unwrap_err();
+        assert!(
+            e.to_string()
+                .contains("local_queries must be at most 255 with 1024 queries in query_mode = \"klein\", got 256"),
+            "{e}"
+        );
+        let e = TrainConfig::from_toml("queries = 16\nlocal_queries = 16\n", p).unwrap_err().to_string();
+        assert!(e.contains("at most 15 with 16 queries in query_mode = \"random\""), "{e}");
+        let e = TrainConfig::from_toml("query_mode = \"grid\"\nlocal_queries = 4\n", p).unwrap_err().to_string();
+        assert!(e.contains("local_queries applies to query_mode = \"random\" or \"klein\" only"), "{e}");
+        let e = TrainConfig::from_toml("local_queries = 4\nloss_queries = 8192\n", p).unwrap_err().to_string();
+        assert!(e.contains("set one of them"), "{e}");
+        for scales in ["[]", "[0.0]", "[50.0]", "[2.0, nan]"] {
+            let e = TrainConfig::from_toml(&format!("local_scales_deg = {scales}\n"), p).unwrap_err().to_string();
+            assert!(
+                e.contains("n.toml") && e.contains("local_scales_deg must list scales in (0°, 45°]"),
+                "{scales}: {e}"
+            );
+        }
     }
 
     #[test]

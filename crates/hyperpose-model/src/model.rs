@@ -260,13 +260,36 @@ impl Model {
         groups: usize,
         negative_weight: f64,
     ) -> Result<Tensor> {
+        self.loss_klein_offsets(images, queries, groups, negative_weight, None)
+    }
+
+    /// [`Model::loss_klein`] with `offsets` (one per query, image after image) added to the
+    /// logits before the softmax: the importance weights of queries drawn near the ground
+    /// truth ([`crate::queries::LocalQueries::offsets`]). `None` is [`Model::loss_klein`].
+    pub fn loss_klein_offsets(
+        &self,
+        images: &Tensor,
+        queries: &[[f32; 9]],
+        groups: usize,
+        negative_weight: f64,
+        offsets: Option<&[f32]>,
+    ) -> Result<Tensor> {
         if !(negative_weight.is_finite() && negative_weight > 0.0) {
             return Err(ModelError::Invalid(format!("negative_weight must be positive, got {negative_weight}")));
+        }
+        if let Some(o) = offsets {
+            if o.len() != queries.len() || o.iter().any(|v| !v.is_finite()) {
+                return Err(ModelError::Invalid(format!(
+                    "{} loss offsets for {} queries, or one not finite",
+                    o.len(),
+                    queries.len()
+                )));
+            }
         }
         let f = hyperpose_kernels::profile::time("phase.trunk_forward", || self.features_t(images, true))?;
         let logits = self.logits_klein(&f, queries, groups)?;
         let _g = hyperpose_kernels::profile::scope("phase.loss");
-        let q = logits.dim(1)?;
+        let (b, q) = logits.dims2()?;
         let logits = if negative_weight == 1.0 {
             logits
         } else {
@@ -275,6 +298,13 @@ impl Model {
             shift[q - 1] = 0.0;
             let shift = Tensor::from_vec(shift, (1, q), logits.device())?.to_dtype(logits.dtype())?;
             logits.broadcast_add(&shift)?
+        };
+        let logits = match offsets {
+            None => logits,
+            Some(o) => {
+                let o = Tensor::from_slice(o, (b, q), logits.device())?.to_dtype(logits.dtype())?;
+                (logits + o)?
+            }
         };
         let lsm = candle_nn::ops::log_softmax(&logits, D::Minus1)?;
         Ok(lsm.narrow(1, q - 1, 1)?.mean_all()?.neg()?)

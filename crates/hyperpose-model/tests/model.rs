@@ -643,3 +643,123 @@ fn a_model_saved_as_a_run_loads_with_the_same_outputs() {
     assert!(err.to_string().contains("not this model's"), "{err}");
     assert!(!elsewhere.exists());
 }
+
+/// `loss_klein_offsets` adds each query's offset to its logit before the softmax: zero
+/// offsets are `loss_klein` bit for bit, others match the formula on the logits, and offsets
+/// of the wrong length or not finite are refused.
+#[test]
+fn loss_offsets_shift_each_querys_logit() {
+    let cfg = small(HeadConfig::Hyper { hidden: 16 }, EmbeddingConfig::default());
+    let m = Model::new(&cfg, &Device::Cpu, 5).unwrap();
+    let (b, n) = (2, 6);
+    let x = images(b, 32, 3);
+    let q: Vec<[f32; 9]> = so3_grid::uniform_rotations(11, b * n).iter().map(so3_grid::to_row_major_f32).collect();
+    let scalar = |t: &Tensor| t.to_scalar::<f32>().unwrap() as f64;
+    let plain = scalar(&m.loss_klein(&x, &q, 0, 1.0).unwrap());
+    let zeros = vec![0.0f32; b * n];
+    assert_eq!(scalar(&m.loss_klein_offsets(&x, &q, 0, 1.0, Some(&zeros)).unwrap()), plain);
+    let offsets: Vec<f32> = (0..b * n).map(|i| (i as f32 * 0.7).sin() * 2.0).collect();
+    let shifted = scalar(&m.loss_klein_offsets(&x, &q, 0, 1.0, Some(&offsets)).unwrap());
+    let logits = m.logits(&m.features_t(&x, true).unwrap(), &q).unwrap().to_vec2::<f32>().unwrap();
+    let by_hand: f64 = logits
+        .iter()
+        .zip(offsets.chunks(n))
+        .map(|(l, o)| {
+            let s: Vec<f64> = l.iter().zip(o).map(|(&l, &o)| l as f64 + o as f64).collect();
+            s.iter().map(|v| v.exp()).sum::<f64>().ln() - s[n - 1]
+        })
+        .sum::<f64>()
+        / b as f64;
+    assert!((shifted - by_hand).abs() < 1e-4, "{shifted} against {by_hand}");
+    assert!((shifted - plain).abs() > 0.1, "the offsets change the loss");
+    let e = m.loss_klein_offsets(&x, &q, 0, 1.0, Some(&zeros[1..])).unwrap_err().to_string();
+    assert!(e.contains("11 loss offsets for 12 queries"), "{e}");
+    let mut nan = zeros.clone();
+    nan[3] = f32::NAN;
+    assert!(m.loss_klein_offsets(&x, &q, 0, 1.0, Some(&nan)).is_err());
+}
+
+/// The local queries' angles from the ground truth follow the density the offsets use: the
+/// empirical distribution of 40 000 draws against the CDF `∫ g(θ) π(1 − cos θ) dθ` (the
+/// shell's volume in the measure of total π²), which is also 1 over the whole group.
+#[test]
+fn local_queries_are_drawn_from_their_density() {
+    use hyperpose_model::queries::LocalQueries;
+    use rand::SeedableRng;
+    let local = LocalQueries { count: 1, scales: [1.5f64, 4.0, 10.0, 30.0].map(f64::to_radians).to_vec() };
+    let steps = 200_000;
+    let dt = std::f64::consts::PI / steps as f64;
+    let mut cdf = vec![0.0; steps + 1];
+    for i in 0..steps {
+        let t = (i as f64 + 0.5) * dt;
+        cdf[i + 1] = cdf[i] + local.density(t) * std::f64::consts::PI * (1.0 - t.cos()) * dt;
+    }
+    assert!((cdf[steps] - 1.0).abs() < 2e-3, "total {}", cdf[steps]);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(3);
+    let gt = so3_grid::uniform_rotations(4, 1)[0];
+    let mut angles: Vec<f64> =
+        (0..40_000).map(|_| so3_grid::geodesic_distance(&gt, &local.draw(&mut rng, &gt))).collect();
+    angles.sort_by(f64::total_cmp);
+    let worst = angles
+        .iter()
+        .enumerate()
+        .map(|(i, &a)| ((i as f64 + 0.5) / angles.len() as f64 - cdf[((a / dt) as usize).min(steps)]).abs())
+        .fold(0.0, f64::max);
+    // Kolmogorov–Smirnov at 40 000 samples: 0.0097 is the 0.1 % level.
+    assert!(worst < 0.0097, "largest gap between the empirical and the density's CDF: {worst}");
+}
+
+/// With local queries the loss's normaliser, `Σ e^{f(x)}/D(x)` over the queries, estimates
+/// `∫ e^f` of a density peaked at the ground truth (about 3° wide) within 0.1 in the log,
+/// in Klein and random query modes, where the uniform queries alone are capped by the ground
+/// truth's own term several nats above it.
+#[test]
+fn local_query_offsets_estimate_a_sharp_normaliser() {
+    use hyperpose_model::queries::draw_queries;
+    use hyperpose_model::{QueryMode, TrainConfig};
+    let kappa = 1.0 / 3f64.to_radians().powi(2);
+    // ∫ e^{κ(cos θ − 1)} π(1 − cos θ) dθ over [0, π].
+    let steps = 100_000;
+    let dt = std::f64::consts::PI / steps as f64;
+    let z: f64 = (0..steps)
+        .map(|i| {
+            let t = (i as f64 + 0.5) * dt;
+            (kappa * (t.cos() - 1.0)).exp() * std::f64::consts::PI * (1.0 - t.cos()) * dt
+        })
+        .sum();
+    let gts: Vec<[f32; 9]> = so3_grid::uniform_rotations(8, 4).iter().map(so3_grid::to_row_major_f32).collect();
+    let f = |gt: &[f32; 9], x: &[f32; 9]| {
+        let tr: f64 = gt.iter().zip(x).map(|(a, b)| (*a as f64) * (*b as f64)).sum();
+        kappa * ((tr - 1.0) / 2.0 - 1.0)
+    };
+    for mode in [QueryMode::Klein, QueryMode::Random] {
+        let cfg = TrainConfig { queries: 1024, query_mode: mode, local_queries: 32, ..TrainConfig::default() };
+        cfg.validate(std::path::Path::new("test")).unwrap();
+        let (mut local_err, mut uniform_err) = (0.0f64, 0.0f64);
+        let draws = 16;
+        for step in 0..draws {
+            let s = draw_queries(&cfg, step, &gts, None);
+            let offsets = s.offsets.as_ref().expect("local queries have offsets");
+            for (b, gt) in gts.iter().enumerate() {
+                let range = b * 1024..(b + 1) * 1024;
+                let (xs, os) = (&s.rotations[range.clone()], &offsets[range]);
+                assert_eq!(xs[1023], *gt, "the ground truth is last");
+                let lse = |v: &mut dyn Iterator<Item = f64>| {
+                    let v: Vec<f64> = v.collect();
+                    let m = v.iter().cloned().fold(f64::MIN, f64::max);
+                    m + v.iter().map(|x| (x - m).exp()).sum::<f64>().ln()
+                };
+                let q_over_pi2 = (1024.0 / (std::f64::consts::PI * std::f64::consts::PI)).ln();
+                let local = lse(&mut xs.iter().zip(os).map(|(x, o)| f(gt, x) + *o as f64)) - q_over_pi2;
+                let uniform = lse(&mut xs.iter().map(|x| f(gt, x))) - q_over_pi2;
+                local_err += (local - z.ln()) / (draws as usize * gts.len()) as f64;
+                uniform_err += (uniform - z.ln()) / (draws as usize * gts.len()) as f64;
+            }
+        }
+        assert!(local_err.abs() < 0.1, "{mode:?}: the local estimate is {local_err:+.3} off ln Z = {:.3}", z.ln());
+        assert!(uniform_err > 3.0, "{mode:?}: the uniform estimate is only {uniform_err:+.3} off");
+    }
+    // Without local queries there are no offsets, and the queries are the uniform ones.
+    let plain = TrainConfig { queries: 1024, query_mode: QueryMode::Klein, ..TrainConfig::default() };
+    assert!(draw_queries(&plain, 3, &gts, None).offsets.is_none());
+}

@@ -240,10 +240,11 @@ pub fn train_step_profile(b: &TrainStepBench, kernels: Kernels) -> Result<(Vec<f
     let batch = bench_batch(b);
     let mut step = |i: u64| -> Result<f64> {
         let s = Instant::now();
-        let (queries, groups) =
+        let queries =
             profile::time("phase.queries", || hyperpose_model::queries::draw_queries(&cfg, i, &batch.rotations, None));
         let images = model.images_tensor(&batch.images, batch.batch_size, batch.height, batch.width)?;
-        let loss = model.loss_klein(&images, &queries, groups, 1.0)?;
+        let loss =
+            model.loss_klein_offsets(&images, &queries.rotations, queries.groups, 1.0, queries.offsets.as_deref())?;
         std::hint::black_box(loss.to_scalar::<f32>()?);
         drop(hyperpose_kernels::deferred_grad::take_deferred(&deferred));
         let grads = profile::time("phase.backward", || loss.backward())?;

@@ -261,12 +261,18 @@ impl Trainer {
 
     /// One iteration on `batch`; returns the loss (before the update).
     pub fn train_step(&mut self, batch: &Batch) -> Result<f64> {
-        let (queries, groups) = profile::time("step.queries", || {
+        let queries = profile::time("step.queries", || {
             draw_queries(&self.cfg, self.step, &batch.rotations, self.grid.as_deref())
         });
         let images = self.model.images_tensor(&batch.images, batch.batch_size, batch.height, batch.width)?;
         let loss = profile::time("step.forward", || {
-            self.model.loss_klein(&images, &queries, groups, self.cfg.negative_weight())
+            self.model.loss_klein_offsets(
+                &images,
+                &queries.rotations,
+                queries.groups,
+                self.cfg.negative_weight(),
+                queries.offsets.as_deref(),
+            )
         })?;
         let value = loss.to_dtype(candle_core::DType::F64)?.to_scalar::<f64>()?;
         let iteration = self.step + 1;
