@@ -460,7 +460,8 @@ impl TrainConfig {
                 return bad("local_queries and loss_queries both lift the loss's cap; set one of them".into());
             }
             let most = match self.query_mode {
-                QueryMode::Klein => crate::queries::klein_groups(self.queries),
+                // The Klein groups that fit before the ground truth (`queries::klein_groups`).
+                QueryMode::Klein => (self.queries - 1) / hyperpose_kernels::klein::GROUP,
                 _ => self.queries - 1,
             };
             if self.local_queries > most {
