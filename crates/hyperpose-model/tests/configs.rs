@@ -34,9 +34,9 @@ fn shipped_configs_parse_with_the_papers_settings() {
     );
     assert_eq!(cpu.effective_warmup(), 100);
     let lite = config("symsol1-lite-cpu.toml");
-    assert_eq!((lite.model.backbone_width, lite.queries, lite.lr, lite.image_size), (16, 1024, 5e-4, 64));
+    assert_eq!((lite.model.backbone_width, lite.queries, lite.lr, lite.image_size), (16, 1024, 8e-4, 64));
     assert!(
-        (lite.lr * lite.head_lr_scale - 5e-4 / 3.0).abs() < 1e-12,
+        (lite.lr * lite.head_lr_scale - 8e-4 / 3.0).abs() < 1e-12,
         "the head trains at a third of the backbone's rate"
     );
     assert_eq!(lite.in_plane_rotation, InPlaneRotation::Uniform { max_deg: 60.0 });
