@@ -150,7 +150,10 @@ impl LocalQueries {
     /// `−f(R_gt) + ln Σ_x e^{f(x)}/D(x)` up to the constant `ln(π² D(R_gt)/Q)`.
     pub fn offsets(&self, gt: &[f32; 9], queries: &[[f32; 9]], slots: &[[f64; 3]]) -> Vec<f32> {
         let q = queries.len();
-        let uniform = (q - slots.len() * self.count) as f64 / PI2;
+        // The draws clamp their count the same way (groups before the ground truth, or
+        // queries before it), so the weights describe what was drawn for any `count`.
+        let count = self.count.min((q - 1) / slots.len());
+        let uniform = (q - slots.len() * count) as f64 / PI2;
         let cos_reach = self.reach().cos();
         let g: [f64; 9] = gt.map(f64::from);
         queries
@@ -172,7 +175,7 @@ impl LocalQueries {
                         self.density(sin.atan2(cos))
                     })
                     .sum();
-                let d = uniform + self.count as f64 * near;
+                let d = uniform + count as f64 * near;
                 -(PI2 * d / q as f64).ln() as f32
             })
             .collect()
