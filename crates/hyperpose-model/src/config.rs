@@ -184,9 +184,10 @@ pub struct TrainConfig {
     /// SYMSOL shapes drawn more often than the others: each training example of a shape
     /// named here appears this many times per epoch (TOML: `[shape_repeats]` with
     /// `icosa = 2`); unnamed shapes appear once. Why a knob: in one model for five solids the
-    /// icosahedron learns last. On SYMSOL I-lite, drawing it 2× or 3× as often gained it
-    /// 0.65–0.96 of log likelihood. The other four shapes lost about as much in total, so
-    /// the average was level or worse (docs/experiments.md, #30–#32). Empty (the default, as in
+    /// icosahedron learns last. On SYMSOL I-lite at 30 000 steps, drawing it twice as often
+    /// gains it 1.2–1.3 of log likelihood and the average 0.09 (the other four lose 0.1–0.3
+    /// each; docs/experiments.md, #125–#128), so `configs/symsol1-lite-cpu.toml` does; at
+    /// 8486 steps of an older recipe the average was level (#30–#32). Empty (the default, as in
     /// the paper): uniform.
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub shape_repeats: BTreeMap<String, u32>,

@@ -43,6 +43,11 @@ fn shipped_configs_parse_with_the_papers_settings() {
     assert_eq!(lite.mirror, hyperpose_data::augment::Mirror::Light);
     assert_eq!(lite.model.head, HeadConfig::Hyper { hidden: 512 }, "the generated MLP at twice the paper's width");
     assert_eq!(lite.query_mode, hyperpose_model::QueryMode::Klein, "the queries in Klein groups");
+    assert_eq!(
+        lite.shape_repeats,
+        [("icosa".to_string(), 2)].into(),
+        "the icosahedron drawn twice as often, the others once"
+    );
     // The paper's recipes train on the images as stored.
     for paper in ["symsol1-paper.toml", "symsol2-paper.toml", "pascal3d-paper.toml"] {
         assert_eq!(config(paper).in_plane_rotation, InPlaneRotation::None, "{paper}");

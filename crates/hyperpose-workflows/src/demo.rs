@@ -366,7 +366,8 @@ fn report_markdown(r: &ReportInputs) -> String {
             s,
             "\nThis is the tuned CPU recipe of the SYMSOL I-lite benchmark; 30 minutes of it on 4000 pre-rendered \
              images per shape (`hyperpose bench quality --heads hyper --config {TUNED_CONFIG_PATH} --minutes 30`) \
-             reached an average of {} with the backbone at 5e-4, which 8e-4 beats by 0.2 at a fixed 30 000 steps \
+             reached an average of {} with the backbone at 5e-4 and the five shapes drawn equally often; today's \
+             rate (8e-4) with the icosahedron drawn twice as often beats that recipe by 0.3 at a fixed 30 000 steps \
              (docs/results.md).",
             tuned_30_min()
         );
