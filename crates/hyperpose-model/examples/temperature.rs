@@ -29,7 +29,8 @@ fn main() -> Result<(), Box<dyn Error>> {
         for ex in symsol::examples(&data, split, &[shape])?.take(per_shape) {
             let ex = ex?;
             let image = image_tensor(&model, &ex.image)?;
-            let (g, at) = model.log_density_on_grid_and_at(&image, &grid, &[ex.equivalent.clone()])?.swap_remove(0);
+            let (g, at) =
+                model.log_density_on_grid_and_at(&image, &grid, std::slice::from_ref(&ex.equivalent))?.swap_remove(0);
             for (s, &t) in sums.iter_mut().zip(&TEMPERATURES) {
                 let scaled: Vec<f32> = g.iter().map(|&v| (f64::from(v) / t) as f32).collect();
                 let lse = logsumexp(&scaled);
