@@ -40,7 +40,7 @@ fn main() -> Result<(), Box<dyn Error>> {
             n += 1;
         }
         for ((s, &t), a) in sums.iter().zip(&TEMPERATURES).zip(all.iter_mut()) {
-            *a += s / n as f64 / 5.0;
+            *a += s / n as f64 / Shape::SYMSOL1.len() as f64;
             println!(
                 "{}",
                 serde_json::json!({"shape": shape.name(), "temperature": t, "log_likelihood": s / n as f64, "images": n})

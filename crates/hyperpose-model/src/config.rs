@@ -185,7 +185,7 @@ pub struct TrainConfig {
     /// named here appears this many times per epoch (TOML: `[shape_repeats]` with
     /// `icosa = 2`); unnamed shapes appear once. Why a knob: in one model for five solids the
     /// icosahedron learns last. On SYMSOL I-lite at 30 000 steps, drawing it twice as often
-    /// gains it 1.2–1.3 of log likelihood and the average 0.09 (the other four lose 0.1–0.3
+    /// gains it 1.2–1.4 of log likelihood and the average 0.09–0.15 (the other four lose 0.1–0.3
     /// each; docs/experiments.md, #125–#128), so `configs/symsol1-lite-cpu.toml` does; at
     /// 8486 steps of an older recipe the average was level (#30–#32). Empty (the default, as in
     /// the paper): uniform.
