@@ -10,7 +10,7 @@
 
 mod common;
 
-use hyperpose_data::{symsol, Shape};
+use hyperpose_data::Shape;
 use hyperpose_model::{density::logsumexp, predict::image_tensor, queries::make_queries};
 use so3_grid::HopfGrid;
 use std::error::Error;
@@ -28,8 +28,7 @@ fn main() -> Result<(), Box<dyn Error>> {
     for shape in Shape::SYMSOL1 {
         let (mut estimate, mut share) = ([0f64; QUERIES.len()], [0f64; QUERIES.len()]);
         let (mut exact, mut n) = (0f64, 0u64);
-        for ex in symsol::examples(&data, split, &[shape])?.take(per_shape) {
-            let ex = ex?;
+        for ex in common::shape_examples(&data, split, shape, per_shape)? {
             let image = image_tensor(&model, &ex.image)?;
             let features = model.features(&image)?;
             let gt = so3_grid::to_row_major_f32(&ex.rotation);
@@ -44,11 +43,6 @@ fn main() -> Result<(), Box<dyn Error>> {
             }
             exact += model.log_density_at(&image, &[ex.rotation], &grid)?[0] as f64;
             n += 1;
-        }
-        if n == 0 {
-            return Err(
-                format!("no {} images in the {} split of {}", shape.name(), split.name(), data.display()).into()
-            );
         }
         let draws = (n * DRAWS) as f64;
         print!("{:6} {:5.2} |", shape.name(), exact / n as f64);

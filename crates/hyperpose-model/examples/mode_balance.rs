@@ -15,7 +15,7 @@
 
 mod common;
 
-use hyperpose_data::{symsol, Shape};
+use hyperpose_data::Shape;
 use hyperpose_model::{density::logsumexp, predict::image_tensor};
 use so3_grid::HopfGrid;
 use std::error::Error;
@@ -25,8 +25,7 @@ fn main() -> Result<(), Box<dyn Error>> {
     let grid = HopfGrid::new(4)?;
     for shape in Shape::SYMSOL1 {
         let (mut metric, mut balanced, mut rendered, mut lo, mut hi, mut n) = (0f64, 0f64, 0f64, 0f64, 0f64, 0u64);
-        for ex in symsol::examples(&data, split, &[shape])?.take(per_shape) {
-            let ex = ex?;
+        for ex in common::shape_examples(&data, split, shape, per_shape)? {
             let image = image_tensor(&model, &ex.image)?;
             if ex.equivalent.is_empty() {
                 return Err(format!("a {} image has no annotated rotations", shape.name()).into());
@@ -42,11 +41,6 @@ fn main() -> Result<(), Box<dyn Error>> {
             lo += log_p.iter().copied().fold(f32::INFINITY, f32::min) as f64;
             hi += log_p.iter().copied().fold(f32::NEG_INFINITY, f32::max) as f64;
             n += 1;
-        }
-        if n == 0 {
-            return Err(
-                format!("no {} images in the {} split of {}", shape.name(), split.name(), data.display()).into()
-            );
         }
         let n = n as f64;
         let line = serde_json::json!({

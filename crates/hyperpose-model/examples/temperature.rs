@@ -11,7 +11,7 @@
 
 mod common;
 
-use hyperpose_data::{symsol, Shape};
+use hyperpose_data::Shape;
 use hyperpose_model::{density::logsumexp, predict::image_tensor};
 use so3_grid::HopfGrid;
 use std::error::Error;
@@ -25,9 +25,11 @@ fn main() -> Result<(), Box<dyn Error>> {
     let mut all = vec![0f64; TEMPERATURES.len()];
     for shape in Shape::SYMSOL1 {
         let mut sums = vec![0f64; TEMPERATURES.len()];
-        let mut n = 0usize;
-        for ex in symsol::examples(&data, split, &[shape])?.take(per_shape) {
-            let ex = ex?;
+        let examples = common::shape_examples(&data, split, shape, per_shape)?;
+        for ex in &examples {
+            if ex.equivalent.is_empty() {
+                return Err(format!("a {} image has no annotated rotations", shape.name()).into());
+            }
             let image = image_tensor(&model, &ex.image)?;
             let (g, at) =
                 model.log_density_on_grid_and_at(&image, &grid, std::slice::from_ref(&ex.equivalent))?.swap_remove(0);
@@ -37,8 +39,8 @@ fn main() -> Result<(), Box<dyn Error>> {
                 let mean = at.iter().map(|&v| f64::from(v) / t - lse + norm).sum::<f64>() / at.len() as f64;
                 *s += mean;
             }
-            n += 1;
         }
+        let n = examples.len();
         for ((s, &t), a) in sums.iter().zip(&TEMPERATURES).zip(all.iter_mut()) {
             *a += s / n as f64 / Shape::SYMSOL1.len() as f64;
             println!(

@@ -1,7 +1,7 @@
 //! What the diagnostic examples that read `RUN_DIR DATA_DIR [test|train] [IMAGES_PER_SHAPE]`
-//! share: their command line.
+//! share: their command line and the examples of one shape.
 
-use hyperpose_data::Split;
+use hyperpose_data::{symsol, Example, Shape, Split};
 use hyperpose_model::Model;
 use std::error::Error;
 use std::path::{Path, PathBuf};
@@ -34,4 +34,19 @@ pub fn run_args(name: &str, default_per_shape: usize) -> Result<RunArgs, Box<dyn
     };
     let (model, _) = Model::load(Path::new(&args[0]))?;
     Ok(RunArgs { model, data: PathBuf::from(&args[1]), split, per_shape })
+}
+
+/// The first `per_shape` examples of `shape` in `split` of the SYMSOL folder `data`, decoded; an
+/// error naming the shape, split and folder when it holds none.
+pub fn shape_examples(
+    data: &Path,
+    split: Split,
+    shape: Shape,
+    per_shape: usize,
+) -> Result<Vec<Example>, Box<dyn Error>> {
+    let examples = symsol::examples(data, split, &[shape])?.take(per_shape).collect::<Result<Vec<_>, _>>()?;
+    if examples.is_empty() {
+        return Err(format!("no {} images in the {} split of {}", shape.name(), split.name(), data.display()).into());
+    }
+    Ok(examples)
 }
