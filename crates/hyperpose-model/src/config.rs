@@ -187,8 +187,8 @@ pub struct TrainConfig {
     /// icosahedron learns last. On SYMSOL I-lite at 30 000 steps, drawing it twice as often
     /// gains it 1.2–1.4 of log likelihood and the average 0.09–0.15 (the other four lose 0.1–0.3
     /// each; docs/experiments.md, #125–#128), so `configs/symsol1-lite-cpu.toml` does; at
-    /// 8486 steps of an older recipe the average was level (#30–#32). Empty (the default, as in
-    /// the paper): uniform.
+    /// 8486 steps of an older recipe the average was level (#30–#32), and at 75 000 steps it
+    /// costs 0.07 (#136). Empty (the default, as in the paper): uniform.
     #[serde(skip_serializing_if = "BTreeMap::is_empty")]
     pub shape_repeats: BTreeMap<String, u32>,
     /// The loss normalises as if this many queries had been drawn (at least `queries`):

@@ -15,7 +15,9 @@
 use rayon::prelude::*;
 
 use crate::embedding::CpuEmbedding;
-use hyperpose_kernels::grid_mlp::{epilogue, gemm_row_major, orbit_epilogue, RowLogits};
+use hyperpose_kernels::grid_mlp::{
+    epilogue, gemm_row_major, orbit_epilogue, RowLogits, HALF_TURN_MEMBERS, KLEIN_MEMBERS, ROW_SIGN_PATTERNS,
+};
 
 /// One image's generated MLP, copied to the CPU.
 #[derive(Debug, Clone)]
@@ -259,12 +261,15 @@ impl PixelCtx<'_> {
 
 /// Seconds of the per-pixel grid kernel and of the sign-orbit kernel (interleaved runs, so
 /// that both see the same machine load) for one random 72→256→1 MLP with the paper's
-/// positional encoding on the grid of `level`; grid rotations are made outside the timing.
+/// positional encoding on the grid of `level`, turned on the left by `turn` radians about the
+/// camera axis (as a turned view's grid is; orbits of two unless the turn is a multiple of
+/// 90°); grid rotations are made outside the timing.
 /// For `cargo bench -p hyperpose-train --bench step_and_density` (`HYPERPOSE_BENCH=density-kernels`).
-pub fn compare_grid_kernels(level: u32, runs: usize) -> Result<[Vec<f64>; 2], so3_grid::GridError> {
+pub fn compare_grid_kernels(level: u32, runs: usize, turn: f64) -> Result<[Vec<f64>; 2], so3_grid::GridError> {
     use rand::{Rng, SeedableRng};
     let grid = so3_grid::HopfGrid::new(level)?;
-    let rot = grid.rotations_row_major_f32();
+    let rot: Vec<[f32; 9]> =
+        grid.rotations_row_major_f32().iter().map(|r| hyperpose_data::augment::roll_label(r, turn)).collect();
     let freqs: Vec<f32> = (0..4).map(|j| std::f32::consts::PI * 2f32.powf(j as f32 / 4.0)).collect();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
     let mut v = |n: usize, s: f32| -> Vec<f32> { (0..n).map(|_| rng.random_range(-s..s)).collect() };
@@ -281,21 +286,20 @@ pub fn compare_grid_kernels(level: u32, runs: usize) -> Result<[Vec<f64>; 2], so
     Ok(times)
 }
 
-/// Row signs of the four left multiplications that map the grid onto itself: the identity,
-/// `diag(1, −1, −1) = Rx(π)` (azimuth + π) and `diag(−1, 1, −1)`, `diag(−1, −1, 1)` (the
-/// reflections of the polar angle `θ → π − θ`, with the azimuth negated, combined with half a
-/// turn of tilt).
-const ROW_SIGNS: [[f32; 3]; 4] = [[1.0, 1.0, 1.0], [1.0, -1.0, -1.0], [-1.0, 1.0, -1.0], [-1.0, -1.0, 1.0]];
-
 /// Tolerance on rotation entries when matching grid rotations (f32 rounding is ≈ 1e-7).
 const MATCH_TOL: f32 = 1e-5;
 
-/// Four sphere pixels related by [`ROW_SIGNS`].
+/// Sphere pixels related by row signs ([`ROW_SIGN_PATTERNS`]): four on the Hopf grid, whose
+/// left multiplications by the identity, `diag(1, −1, −1) = Rx(π)` (azimuth + π) and
+/// `diag(−1, 1, −1)`, `diag(−1, −1, 1)` (the reflections of the polar angle `θ → π − θ`, with
+/// the azimuth negated, combined with half a turn of tilt) map it onto itself; two on a grid
+/// turned on the left about the camera axis, which keeps only `diag(−1, −1, 1) = Rz(π)`.
 #[derive(Debug, Clone, Copy)]
 struct Orbit {
     /// The pixel whose rotations are embedded.
     rep: u32,
-    /// `pixels[g]`: the pixel whose rotations are `ROW_SIGNS[g] · R(rep, ·)`.
+    /// `pixels[n]`: the pixel whose rotations are `ROW_SIGN_PATTERNS[members[n]] · R(rep, ·)`
+    /// (the first [`GridOrbits::members`]' length of them are used).
     pixels: [u32; 4],
     /// Whether member `g`'s tilt `k` matches the representative's tilt `k + ntilt/2`, i.e.
     /// its last two columns carry an extra sign: `R(pixels[g], k) = S_g R(rep, k) diag(1, −1, −1)`.
@@ -307,14 +311,28 @@ struct Orbit {
 pub(crate) struct GridOrbits {
     npix: usize,
     ntilt: usize,
+    /// The orbits' members, as indices into [`ROW_SIGN_PATTERNS`]: [`KLEIN_MEMBERS`] on the
+    /// Hopf grid, [`HALF_TURN_MEMBERS`] on a grid turned about the camera axis.
+    members: &'static [usize],
     orbits: Vec<Orbit>,
 }
 
 impl GridOrbits {
-    /// Groups the pixels of `grid` (whose rotations, in index order, are `rotations`), or
-    /// `None` if the rotations do not have the expected symmetry (then the caller uses the
+    /// Groups the pixels of `grid` (whose rotations, in index order, are `rotations`) into
+    /// orbits of four, or of two where the rotations are the grid's turned on the left about
+    /// the z axis, or `None` if the rotations have neither symmetry (then the caller uses the
     /// per-pixel kernel).
     pub(crate) fn new(grid: &so3_grid::HopfGrid, rotations: &[[f32; 9]]) -> Option<GridOrbits> {
+        Self::with_members(grid, rotations, &KLEIN_MEMBERS)
+            .or_else(|| Self::with_members(grid, rotations, &HALF_TURN_MEMBERS))
+    }
+
+    /// Orbits whose members' rows carry the sign patterns `members` against the representative's.
+    fn with_members(
+        grid: &so3_grid::HopfGrid,
+        rotations: &[[f32; 9]],
+        members: &'static [usize],
+    ) -> Option<GridOrbits> {
         let (npix, ntilt) = (grid.num_pixels(), grid.num_tilts());
         if ntilt % 2 != 0 || rotations.len() != npix * ntilt {
             return None;
@@ -349,14 +367,14 @@ impl GridOrbits {
         };
         let checked_tilts = [0, 1, h - 1, h, ntilt - 1];
         let mut assigned = vec![false; npix];
-        let mut orbits = Vec::with_capacity(npix / 4 + 1);
+        let mut orbits = Vec::with_capacity(npix / members.len() + 1);
         for p in 0..npix {
             if assigned[p] {
                 continue;
             }
             let c = col0(p);
             let mut orbit = Orbit { rep: p as u32, pixels: [0; 4], half: [false; 4] };
-            for (g, s) in ROW_SIGNS.iter().enumerate() {
+            for (g, s) in members.iter().map(|&m| &ROW_SIGN_PATTERNS[m]).enumerate() {
                 let q = find([s[0] * c[0], s[1] * c[1], s[2] * c[2]])?;
                 let matches = |sign: f32| {
                     checked_tilts.iter().all(|&k| {
@@ -374,7 +392,7 @@ impl GridOrbits {
                 orbit.pixels[g] = q as u32;
             }
             // Orbits must partition the pixels (parallel tasks write disjoint outputs).
-            for g in 0..4 {
+            for g in 0..members.len() {
                 let q = orbit.pixels[g] as usize;
                 if assigned[q] && !orbit.pixels[..g].contains(&orbit.pixels[g]) {
                     return None;
@@ -383,7 +401,7 @@ impl GridOrbits {
             }
             orbits.push(orbit);
         }
-        Some(GridOrbits { npix, ntilt, orbits })
+        Some(GridOrbits { npix, ntilt, members, orbits })
     }
 }
 
@@ -409,12 +427,13 @@ impl SharedOut {
 ///
 /// The last two columns of `R(pixel, tilt)` change sign under half a turn of tilt
 /// (`Rx(t + π) = Rx(t)·diag(1, −1, −1)`), and whole rows change sign between the four pixels
-/// of an orbit (`ROW_SIGNS`). Cosine features are even, so for the representative's first
+/// of an orbit (`ROW_SIGN_PATTERNS`). Cosine features are even, so for the representative's first
 /// `ntilt/2` tilts the pre-activations of all 8 related rotations are
 /// `b1 + γ₀W₀ + C·W_c ± S₀W₀' ± S₁W₁' ± S₂W₂'` — the cosine features `C` (24) and the sine
 /// features of the rows 0, 1, 2 of the last two columns (8 each) are shared, only the signs
 /// and the first-column bias `γ₀W₀` (computed exactly per pixel) differ. So the four
-/// products run once, as `[ntilt/2 × K]·[K × H]` gemms, for 8 outputs each.
+/// products run once, as `[ntilt/2 × K]·[K × H]` gemms, for 8 outputs each. On a grid turned
+/// about the camera axis, whose orbits have two members (`Rz(π)` alone), for 4 outputs each.
 fn orbit_logits(mlp: &CpuMlp, freqs: &[f32], sin_first: bool, orbits: &GridOrbits, rotations: &[[f32; 9]]) -> Vec<f32> {
     let hd = mlp.hidden();
     let m = freqs.len();
@@ -443,8 +462,18 @@ fn orbit_logits(mlp: &CpuMlp, freqs: &[f32], sin_first: bool, orbits: &GridOrbit
     };
     let (w_rest, w_col0) = (rows_of(&idx), rows_of(&idx0));
     let e = 12 * m;
-    let ctx =
-        OrbitCtx { freqs, b1: &mlp.b1, w2: &mlp.w2, b2: mlp.b2, w_rest: &w_rest, w_col0: &w_col0, rotations, npix };
+    let pairs = orbits.members == HALF_TURN_MEMBERS;
+    let ctx = OrbitCtx {
+        freqs,
+        b1: &mlp.b1,
+        w2: &mlp.w2,
+        b2: mlp.b2,
+        w_rest: &w_rest,
+        w_col0: &w_col0,
+        rotations,
+        npix,
+        pairs,
+    };
     let mut out = vec![0f32; npix * ntilt];
     let ptr = SharedOut(out.as_mut_ptr());
     orbits.orbits.par_iter().for_each_init(
@@ -454,13 +483,13 @@ fn orbit_logits(mlp: &CpuMlp, freqs: &[f32], sin_first: bool, orbits: &GridOrbit
             cos: vec![0f32; half * 6],
             feat: vec![0f32; half * e],
             prods: vec![0f32; 4 * half * hd],
-            bias: vec![0f32; 4 * hd],
+            bias: vec![0f32; orbits.members.len() * hd],
             sums: vec![[[0f32; 2]; 4]; half],
         },
         |bufs, orbit| {
             ctx.orbit(orbit, bufs);
             for (k, s) in bufs.sums.iter().enumerate() {
-                for (g, pair) in s.iter().enumerate() {
+                for (g, pair) in s.iter().enumerate().take(orbits.members.len()) {
                     for (neg, &v) in pair.iter().enumerate() {
                         let tilt = k + half * (neg ^ orbit.half[g] as usize);
                         let i = tilt * npix + orbit.pixels[g] as usize;
@@ -484,6 +513,8 @@ struct OrbitCtx<'a> {
     w_col0: &'a [f32],
     rotations: &'a [[f32; 9]],
     npix: usize,
+    /// Whether the orbits are [`HALF_TURN_MEMBERS`]' pairs (else [`KLEIN_MEMBERS`]' fours).
+    pairs: bool,
 }
 
 struct OrbitBufs {
@@ -493,7 +524,8 @@ struct OrbitBufs {
     feat: Vec<f32>,
     prods: Vec<f32>,
     bias: Vec<f32>,
-    sums: Vec<RowLogits>,
+    /// Per representative row, two logits per member (only the first `members` are set).
+    sums: Vec<RowLogits<4>>,
 }
 
 impl OrbitCtx<'_> {
@@ -565,7 +597,12 @@ impl OrbitCtx<'_> {
         for (t, sums) in bufs.sums.iter_mut().enumerate() {
             let r = t * hd..(t + 1) * hd;
             let prods = [&pc[r.clone()], &p0[r.clone()], &p1[r.clone()], &p2[r]];
-            *sums = orbit_epilogue(prods, &bufs.bias, self.w2, self.b2);
+            *sums = if self.pairs {
+                let [a, b] = orbit_epilogue(prods, &bufs.bias, self.w2, self.b2, HALF_TURN_MEMBERS);
+                [a, b, [0.0; 2], [0.0; 2]]
+            } else {
+                orbit_epilogue(prods, &bufs.bias, self.w2, self.b2, KLEIN_MEMBERS)
+            };
         }
     }
 }
@@ -611,6 +648,30 @@ mod tests {
         assert!(GridOrbits::new(&grid, &rot[1..]).is_none());
     }
 
+    /// The grid's rotations turned on the left by `angle` about the z axis (the camera axis).
+    fn turned_grid(rot: &[[f32; 9]], angle: f64) -> Vec<[f32; 9]> {
+        rot.iter().map(|r| hyperpose_data::augment::roll_label(r, angle)).collect()
+    }
+
+    #[test]
+    fn a_turned_grid_keeps_its_half_turn_orbits_in_pairs() {
+        for level in 1..=3 {
+            let grid = so3_grid::HopfGrid::new(level).unwrap();
+            let rot = turned_grid(&grid.rotations_row_major_f32(), 0.37);
+            let o = GridOrbits::new(&grid, &rot).expect("a turned grid keeps Rz(π)'s orbits");
+            assert_eq!(o.members, HALF_TURN_MEMBERS, "level {level}: only Rz(π) commutes with the turn");
+            let mut seen = vec![0u32; grid.num_pixels()];
+            for orbit in &o.orbits {
+                assert_ne!(orbit.pixels[0], orbit.pixels[1], "level {level}: {orbit:?}");
+                orbit.pixels[..2].iter().for_each(|&p| seen[p as usize] += 1);
+            }
+            assert!(seen.iter().all(|&c| c == 1), "level {level}: pixels not partitioned");
+        }
+        // The Hopf grid itself keeps its orbits of four.
+        let grid = so3_grid::HopfGrid::new(2).unwrap();
+        assert_eq!(GridOrbits::new(&grid, &grid.rotations_row_major_f32()).unwrap().members, KLEIN_MEMBERS);
+    }
+
     #[test]
     fn orbit_kernel_matches_the_plain_kernels() {
         for (level, freqs, sin_first, h) in [
@@ -619,19 +680,23 @@ mod tests {
             (3, vec![1.0, 2.0, 4.0, 8.0], false, 40),
         ] {
             let grid = so3_grid::HopfGrid::new(level).unwrap();
-            let rot = grid.rotations_row_major_f32();
             let mlp = random_mlp(18 * freqs.len(), h, level as u64);
             let emb = crate::embedding::CpuEmbedding::Positional { freqs: freqs.clone(), sin_first };
-            let plain = mlp_logits(&mlp, &emb, &rot);
-            let pixels = mlp_logits_grid_pixels(&mlp, &freqs, sin_first, &grid, &rot);
-            let orbits = GridOrbits::new(&grid, &rot).unwrap();
-            let fast = orbit_logits(&mlp, &freqs, sin_first, &orbits, &rot);
-            let (lo, hi) = plain.iter().fold((f32::MAX, f32::MIN), |(l, h), &v| (l.min(v), h.max(v)));
-            assert!(hi - lo > 0.1, "level {level}: logits nearly constant, the comparison would be vacuous");
-            for i in 0..plain.len() {
-                let tol = 1e-4 * (1.0 + plain[i].abs());
-                assert!((fast[i] - plain[i]).abs() < tol, "level {level}, index {i}: {} vs {}", fast[i], plain[i]);
-                assert!((pixels[i] - plain[i]).abs() < tol, "level {level}, index {i}: {} vs {}", pixels[i], plain[i]);
+            // The grid, and the grid turned about the camera axis (orbits of two).
+            for turn in [0.0, -0.9] {
+                let rot = turned_grid(&grid.rotations_row_major_f32(), turn);
+                let plain = mlp_logits(&mlp, &emb, &rot);
+                let pixels = mlp_logits_grid_pixels(&mlp, &freqs, sin_first, &grid, &rot);
+                let orbits = GridOrbits::new(&grid, &rot).unwrap();
+                let fast = orbit_logits(&mlp, &freqs, sin_first, &orbits, &rot);
+                let (lo, hi) = plain.iter().fold((f32::MAX, f32::MIN), |(l, h), &v| (l.min(v), h.max(v)));
+                assert!(hi - lo > 0.1, "level {level}: logits nearly constant, the comparison would be vacuous");
+                for i in 0..plain.len() {
+                    let tol = 1e-4 * (1.0 + plain[i].abs());
+                    let at = format!("level {level}, turn {turn}, index {i}");
+                    assert!((fast[i] - plain[i]).abs() < tol, "{at}: {} vs {}", fast[i], plain[i]);
+                    assert!((pixels[i] - plain[i]).abs() < tol, "{at}: {} vs {}", pixels[i], plain[i]);
+                }
             }
         }
     }

@@ -57,6 +57,7 @@ pub mod pool;
 pub mod predict;
 pub mod queries;
 pub mod resnet;
+pub mod turned_views;
 
 pub use config::{DataFormat, Kernels, ModelConfig, Precision, QueryMode, TrainConfig};
 pub use embedding::{EmbeddingConfig, PositionalFormConfig};

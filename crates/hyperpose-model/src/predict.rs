@@ -303,28 +303,7 @@ impl Predictor {
         density: GridDensity,
         opts: &PredictOptions,
     ) -> Result<Prediction> {
-        check_separation(opts)?;
-        let model = ModelDensity(&self.model);
-        let start = grid.rotation(density.argmax());
-        let mode = match &opts.refine {
-            None => start,
-            Some(r) => refine_estimate(&model, prepared, &start, r).map_err(eval_error)?,
-        };
-        let mode_logit = model.logits(prepared, &[so3_grid::to_row_major_f32(&mode)])?[0];
-        let separation = opts.min_separation_deg.to_radians();
-        let invalid = |e: hyperpose_metrics::MetricsError| ModelError::Invalid(e.to_string());
-        let top = top_modes(grid, &density, opts.top_k, separation, f64::INFINITY).map_err(invalid)?;
-        let count = ModeCountOptions { min_separation: separation, ..ModeCountOptions::default() };
-        let num_modes = estimate_mode_count(grid, &density, &count).map_err(invalid)?;
-        Ok(Prediction {
-            mode,
-            mode_log_density: density.log_density_of_logit(f64::from(mode_logit)),
-            top_modes: top,
-            entropy: density.entropy(),
-            num_modes,
-            num_modes_capped: num_modes >= count.max_modes,
-            density,
-        })
+        prediction_with(&ModelDensity(&self.model), prepared, grid, density, opts)
     }
 
     /// `n` rotations drawn from the density of one image on `grid`, reproducibly from `seed`: a
@@ -384,7 +363,7 @@ impl Predictor {
     }
 
     /// `grid`'s rotations as float32 rows, built once per grid level.
-    fn grid_rows(&self, grid: &HopfGrid) -> Arc<Vec<[f32; 9]>> {
+    pub(crate) fn grid_rows(&self, grid: &HopfGrid) -> Arc<Vec<[f32; 9]>> {
         let mut slot = self.grid_rows.lock().unwrap_or_else(|poisoned| poisoned.into_inner());
         match &*slot {
             Some((level, rows)) if *level == grid.level() => Arc::clone(rows),
@@ -404,4 +383,36 @@ impl Predictor {
         let density = GridDensity::from_logits(logits).map_err(|e| ModelError::Invalid(e.to_string()))?;
         Ok((prepared, density))
     }
+}
+
+/// What [`Predictor::predict`] reports of `density` (on `grid`), the density of `input`
+/// under `model`, which also gives the refinement's and the mode's logits.
+pub(crate) fn prediction_with<M: DensityModel<Error = ModelError>>(
+    model: &M,
+    input: &M::Input,
+    grid: &HopfGrid,
+    density: GridDensity,
+    opts: &PredictOptions,
+) -> Result<Prediction> {
+    check_separation(opts)?;
+    let start = grid.rotation(density.argmax());
+    let mode = match &opts.refine {
+        None => start,
+        Some(r) => refine_estimate(model, input, &start, r).map_err(eval_error)?,
+    };
+    let mode_logit = model.logits(input, &[so3_grid::to_row_major_f32(&mode)])?[0];
+    let separation = opts.min_separation_deg.to_radians();
+    let invalid = |e: hyperpose_metrics::MetricsError| ModelError::Invalid(e.to_string());
+    let top = top_modes(grid, &density, opts.top_k, separation, f64::INFINITY).map_err(invalid)?;
+    let count = ModeCountOptions { min_separation: separation, ..ModeCountOptions::default() };
+    let num_modes = estimate_mode_count(grid, &density, &count).map_err(invalid)?;
+    Ok(Prediction {
+        mode,
+        mode_log_density: density.log_density_of_logit(f64::from(mode_logit)),
+        top_modes: top,
+        entropy: density.entropy(),
+        num_modes,
+        num_modes_capped: num_modes >= count.max_modes,
+        density,
+    })
 }

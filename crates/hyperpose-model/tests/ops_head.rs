@@ -467,14 +467,17 @@ mod klein {
         Tensor::from_vec(out, (b, GROUP * g, e), &Device::Cpu).unwrap().to_dtype(emb.dtype()).unwrap()
     }
 
-    /// (B, G, E, H, left-out classes): G below, at and off a multiple of the 64-group chunk.
-    const CASES: [(usize, usize, usize, usize, &[usize]); 6] = [
+    /// (B, G, E, H, left-out classes): G below, at and off a multiple of the 64-group chunk;
+    /// H a multiple of 16 (f32 on AVX2: the fused register kernel) and not (`gemm`).
+    const CASES: [(usize, usize, usize, usize, &[usize]); 8] = [
         (1, 1, 4, 1, &[]),
         (2, 3, 9, 17, &[]),
         (3, 64, 36, 32, &[]),
         (2, 71, 72, 40, &[]),
+        (2, 71, 72, 48, &[]),
         (2, 129, 12, 16, &[1, 3]),
         (1, 5, 6, 8, &[0]),
+        (2, 9, 10, 32, &[0, 2]),
     ];
 
     fn grads(

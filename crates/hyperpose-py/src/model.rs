@@ -2,7 +2,9 @@
 
 use std::path::{Path, PathBuf};
 
+use hyperpose_metrics::DensityModel;
 use hyperpose_model::predict::Predictor;
+use hyperpose_model::turned_views::TurnedViewsDensity;
 use hyperpose_model::ModelError;
 use numpy::{PyArrayDyn, PyArrayMethods, PyUntypedArrayMethods};
 use pyo3::exceptions::{PyFileNotFoundError, PyValueError};
@@ -142,6 +144,12 @@ pub struct Model {
 }
 
 impl Model {
+    /// The turns of `n` views for this run ([`hyperpose_model::turned_views::view_angles`]).
+    fn view_angles(&self, n: usize) -> PyResult<Vec<f64>> {
+        hyperpose_model::turned_views::view_angles(self.predictor.config(), n)
+            .map_err(|e| PyValueError::new_err(format!("turned_views={n}: {e}")))
+    }
+
     fn prepared(&self, imgs: &Images, bbox: &[Option<[f64; 4]>]) -> Vec<image::RgbImage> {
         imgs.images.iter().zip(bbox).map(|(img, b)| self.predictor.preprocess(img, *b)).collect()
     }
@@ -216,24 +224,34 @@ impl Model {
 
     /// Log densities (volume π²) over the grid of `level`, float32: `[N]` for one image,
     /// `[B, N]` for a batch, in grid index order (`hyperpose.grid(level)`), the same values as
-    /// `hyperpose predict --density-out`.
-    #[pyo3(signature = (images, level = 5, bbox = None))]
+    /// `hyperpose predict --density-out`. With `turned_views=N` (N > 1) each image's density is
+    /// the average over N views of it turned about the camera axis within the turns the run was
+    /// trained with, as `hyperpose predict --turned-views N` (each view costs 4-5 plain ones).
+    #[pyo3(signature = (images, level = 5, bbox = None, turned_views = 1))]
     fn predict<'py>(
         &self,
         py: Python<'py>,
         images: &Bound<'py, PyAny>,
         level: u32,
         bbox: Option<&Bound<'py, PyAny>>,
+        turned_views: usize,
     ) -> PyResult<Bound<'py, PyAny>> {
         let grid = cached_grid(level)?;
-        let (rows, single) = self.each_image(py, images, bbox, |c| self.predictor.log_density(c, grid))?;
+        let angles = self.view_angles(turned_views)?;
+        let (rows, single) = self.each_image(py, images, bbox, |c| {
+            if turned_views == 1 {
+                self.predictor.log_density(c, grid)
+            } else {
+                Ok(TurnedViewsDensity::prepare(&self.predictor, c, &angles, grid)?.grid_log_density().to_vec())
+            }
+        })?;
         rows_output(py, rows, single)
     }
 
     /// Log densities at any `rotations` (`[M, 3, 3]`, the same for every image), normalised
     /// over the grid of `level` so that at grid points they equal `predict`'s: `[M]` for one
-    /// image, `[B, M]` for a batch.
-    #[pyo3(signature = (images, rotations, level = 5, bbox = None))]
+    /// image, `[B, M]` for a batch; `turned_views` as in `predict`.
+    #[pyo3(signature = (images, rotations, level = 5, bbox = None, turned_views = 1))]
     fn log_density<'py>(
         &self,
         py: Python<'py>,
@@ -241,7 +259,9 @@ impl Model {
         rotations: &Bound<'py, PyAny>,
         level: u32,
         bbox: Option<&Bound<'py, PyAny>>,
+        turned_views: usize,
     ) -> PyResult<Bound<'py, PyAny>> {
+        let angles = self.view_angles(turned_views)?;
         let grid = cached_grid(level)?;
         let array = FloatArray::extract(rotations, "rotations")?;
         let r = Rotations::new(&array, "rotations")?;
@@ -249,7 +269,15 @@ impl Model {
             return Err(PyValueError::new_err(format!("rotations: expected [M, 3, 3], got {:?}", array.shape())));
         }
         let rs: Vec<Rotation3<f64>> = r.to_vec();
-        let (rows, single) = self.each_image(py, images, bbox, |c| self.predictor.log_density_at(c, &rs, grid))?;
+        let rows: Vec<[f32; 9]> = rs.iter().map(so3_grid::to_row_major_f32).collect();
+        let (rows, single) = self.each_image(py, images, bbox, |c| {
+            if turned_views == 1 {
+                self.predictor.log_density_at(c, &rs, grid)
+            } else {
+                let views = TurnedViewsDensity::prepare(&self.predictor, c, &angles, grid)?;
+                TurnedViewsDensity(self.predictor.model()).logits(&views, &rows)
+            }
+        })?;
         rows_output(py, rows, single)
     }
 

@@ -119,3 +119,26 @@ def test_samples_are_predicts_and_fast_modes_find_the_grids(tiny, tmp_path):
     assert coarse["index"][0] == full["index"][0]
     with pytest.raises(ValueError, match="7"):
         model.modes(str(image), level=8, fast=True)
+
+
+def test_turned_views_match_the_command_and_need_a_run_trained_with_turns(tiny, tmp_path):
+    image = tiny["data"] / tiny["annotations"][0]["image"]
+    with pytest.raises(ValueError, match="without in-plane turns"):
+        hyperpose.Model.load(tiny["run"]).predict(str(image), level=1, turned_views=3)
+    cfg = tmp_path / "turned.toml"
+    cfg.write_text(
+        'iterations = 3\nbatch_size = 2\nimage_size = 32\nqueries = 8\nwarmup = 1\ncheckpoint_every = 0\n'
+        'shapes = ["cube"]\nin_plane_rotation = "uniform:60"\n[model.head]\nkind = "hyper"\nhidden = 8\n'
+    )
+    run("train", "--quiet", "--config", cfg, "--out", tmp_path / "run")
+    model = hyperpose.Model.load(tmp_path / "run")
+    out = tmp_path / "density.npy"
+    run("predict", "--checkpoint", tmp_path / "run", "--grid-level", "2", "--turned-views", "3", "--density-out", out, image)
+    ref = np.load(out)
+    ours = model.predict(str(image), level=2, turned_views=3)
+    np.testing.assert_allclose(ours, ref, atol=1e-5)
+    assert np.abs(ours - model.predict(str(image), level=2)).max() > 1e-6
+    # The same averaged density at chosen rotations: the grid's own points give its values.
+    rotations = hyperpose.grid(2)[:50]
+    at = model.log_density(str(image), rotations, level=2, turned_views=3)
+    np.testing.assert_allclose(at, ours[:50], atol=2e-3)

@@ -17,13 +17,16 @@ fn main() {
         return;
     }
     if which == "density-kernels" {
-        // The per-pixel kernel against the sign-orbit kernel, interleaved (same load).
-        let [old, new] = hyperpose_model::density::compare_grid_kernels(5, 7).expect("grid");
-        println!(
-            "{{\"bench\": \"density-kernels\", \"level\": 5, \"pixel_kernel_median_s\": {:.4}, \"orbit_kernel_median_s\": {:.4}, \"pixel_runs_s\": {old:?}, \"orbit_runs_s\": {new:?}}}",
-            median(&old),
-            median(&new)
-        );
+        // The per-pixel kernel against the sign-orbit kernel, interleaved (same load), on the
+        // grid and on the grid turned by 20° as a turned view's is (orbits of two).
+        for turn_deg in [0.0f64, 20.0] {
+            let [old, new] = hyperpose_model::density::compare_grid_kernels(5, 7, turn_deg.to_radians()).expect("grid");
+            println!(
+                "{{\"bench\": \"density-kernels\", \"level\": 5, \"turn_deg\": {turn_deg}, \"pixel_kernel_median_s\": {:.4}, \"orbit_kernel_median_s\": {:.4}, \"pixel_runs_s\": {old:?}, \"orbit_runs_s\": {new:?}}}",
+                median(&old),
+                median(&new)
+            );
+        }
         return;
     }
     if which.is_empty() || which == "density" {

@@ -101,14 +101,22 @@ const TUNED_30_MIN_RUNS: [(u64, &str); 3] = [
 /// The host those runs were measured on.
 const TUNED_30_MIN_HOST: &str = "2 cores with AVX2";
 
+/// Today's recipe (the config as committed) in 30 minutes on the same host, seed 0, the test
+/// split (`hyperpose eval`'s JSON, experiment #137).
+const TODAY_30_MIN_RUN: &str = include_str!("../../../docs/results/symsol1-lite-30min-avx2-test-l4-s0-2026-12-25.json");
+
+/// The mean log likelihood of a `hyperpose eval` JSON, two decimals ("?" if it has none).
+fn mean_of(json: &str) -> String {
+    serde_json::from_str::<serde_json::Value>(json)
+        .ok()
+        .and_then(|v| v["mean"]["log_likelihood"].as_f64())
+        .map_or("?".into(), |m| format!("{m:.2}"))
+}
+
 /// What 30 minutes of the tuned recipe reach, from [`TUNED_30_MIN_RUNS`]: "4.90, 5.28 and 5.25 on
 /// seeds 0, 1 and 2 (2 cores with AVX2)".
 fn tuned_30_min() -> String {
-    let mean = |json: &str| -> Option<f64> {
-        serde_json::from_str::<serde_json::Value>(json).ok()?["mean"]["log_likelihood"].as_f64()
-    };
-    let figures: Vec<String> =
-        TUNED_30_MIN_RUNS.iter().map(|(_, json)| mean(json).map_or("?".into(), |m| format!("{m:.2}"))).collect();
+    let figures: Vec<String> = TUNED_30_MIN_RUNS.iter().map(|(_, json)| mean_of(json)).collect();
     let seeds: Vec<String> = TUNED_30_MIN_RUNS.iter().map(|(seed, _)| seed.to_string()).collect();
     format!(
         "{} and {} on seeds {} and {} ({TUNED_30_MIN_HOST})",
@@ -366,9 +374,11 @@ fn report_markdown(r: &ReportInputs) -> String {
             s,
             "\nThis is the tuned CPU recipe of the SYMSOL I-lite benchmark; 30 minutes of it on 4000 pre-rendered \
              images per shape (`hyperpose bench quality --heads hyper --config {TUNED_CONFIG_PATH} --minutes 30`) \
-             reached an average of {} with the backbone at 5e-4 and the five shapes drawn equally often; today's \
-             rate (8e-4) with the icosahedron drawn twice as often beats that recipe by 0.3 at a fixed 30 000 steps \
-             (docs/results.md).",
+             reach an average of {} on seed 0 ({TUNED_30_MIN_HOST}; the paper's full-scale figure is 5.78), and \
+             reached {} with the backbone at its former 5e-4 and the five shapes drawn equally often; scoring each \
+             image's density averaged over 8 turned views (`hyperpose eval --turned-views 8`, not the papers' \
+             one-view protocol) adds about 0.45 more (docs/results.md).",
+            mean_of(TODAY_30_MIN_RUN),
             tuned_30_min()
         );
     }
@@ -415,7 +425,9 @@ mod tests {
     fn the_thirty_minute_line_comes_from_the_runs_files() {
         // docs/results.md quotes these three figures; the report reads them from the runs' JSON.
         assert_eq!(tuned_30_min(), "4.90, 5.28 and 5.25 on seeds 0, 1 and 2 (2 cores with AVX2)");
-        for (seed, json) in TUNED_30_MIN_RUNS {
+        assert_eq!(mean_of(TODAY_30_MIN_RUN), "5.74");
+        assert_eq!(mean_of("{}"), "?");
+        for (seed, json) in TUNED_30_MIN_RUNS.into_iter().chain([(0, TODAY_30_MIN_RUN)]) {
             let v: serde_json::Value = serde_json::from_str(json).unwrap();
             assert_eq!((v["split"].as_str(), v["grid_level"].as_u64()), (Some("test"), Some(4)), "seed {seed}");
         }

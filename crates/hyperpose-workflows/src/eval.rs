@@ -20,6 +20,7 @@ use crate::common::{
     Selection,
 };
 use hyperpose_model::predict::ModelDensity;
+use hyperpose_model::turned_views::{self, TurnedViewsDensity};
 
 /// Offset between the training seed and the seed of held-out synthetic renders, so that
 /// evaluation images are never training images.
@@ -96,6 +97,12 @@ pub struct EvalRequest {
     /// Refine the grid argmax by gradient ascent on the logit (IPDF: 100 steps of 1e-4).
     #[cfg_attr(feature = "clap", arg(long))]
     pub refine: bool,
+    /// Score each image's density averaged over this many views of it turned about the
+    /// camera axis, within the turns the run was trained with (4: ±15° and ±45° for
+    /// `uniform:60`); evens out the heights of a symmetric solid's modes, each view costing 4-5
+    /// plain ones. 1: the image as it is, the paper's protocol.
+    #[cfg_attr(feature = "clap", arg(long, value_name = "N", default_value_t = 1))]
+    pub turned_views: usize,
     /// Draw the first N images with their densities into this folder (created).
     #[cfg_attr(feature = "clap", arg(skip))]
     pub plots: Option<(PathBuf, usize)>,
@@ -129,6 +136,7 @@ impl EvalRequest {
             synthetic_per_shape: 20,
             likelihood: Likelihood::Exact,
             refine: false,
+            turned_views: 1,
             plots: None,
             device: "cpu".into(),
             out: out.into(),
@@ -150,6 +158,9 @@ pub struct Evaluation {
     pub grid_size: usize,
     /// Wall-clock seconds.
     pub seconds: f64,
+    /// The turns, in degrees, of the views whose densities were averaged (`--turned-views`);
+    /// `None` for the image alone.
+    pub turned_views_deg: Option<Vec<f64>>,
 }
 
 /// What the JSON report holds: the report plus how it was made.
@@ -163,6 +174,9 @@ struct EvalOutput<'a> {
     split: String,
     likelihood: LikelihoodMode,
     refine: bool,
+    /// The turns of the averaged views, degrees; absent for the image alone.
+    #[serde(skip_serializing_if = "Option::is_none")]
+    turned_views_deg: Option<Vec<f64>>,
     images: usize,
     seconds: f64,
 }
@@ -181,6 +195,9 @@ pub fn evaluate(args: &EvalRequest) -> Result<Evaluation> {
         bail!("no shapes to evaluate");
     }
     let size = cfg.image_size;
+    let view_angles = turned_views::view_angles(&cfg, args.turned_views).with_context(|| {
+        format!("--turned-views {} with the run in {}", args.turned_views, args.checkpoint.display())
+    })?;
     let start = Instant::now();
 
     let (samples, total, data_desc): (Box<dyn Iterator<Item = Result<Sample>> + Send>, Option<usize>, String) =
@@ -246,6 +263,7 @@ pub fn evaluate(args: &EvalRequest) -> Result<Evaluation> {
     let options = EvalOptions { likelihood: args.likelihood.into(), refine: args.refine.then(RefineOptions::default) };
     let evaluator = GridEvaluator::new(grid, options);
     let density = ModelDensity(predictor.model());
+    let views_density = TurnedViewsDensity(predictor.model());
 
     if let Some((dir, _)) = &args.plots {
         std::fs::create_dir_all(dir).with_context(|| format!("cannot create the plot folder {}", dir.display()))?;
@@ -261,12 +279,16 @@ pub fn evaluate(args: &EvalRequest) -> Result<Evaluation> {
         }
         let ex = example.with_context(|| format!("cannot read example {i}"))?;
         let what = || format!("example {i} ({})", ex.class);
-        let features = predictor.prepare(&ex.image).with_context(what)?;
         let annotations = AnnotationSet::new(ex.equivalent.clone()).map_err(anyhow::Error::from).with_context(what)?;
-        let (m, grid_density) = evaluator
-            .evaluate_with_density(&density, &features, &annotations)
-            .map_err(|e| anyhow!("{e}"))
-            .with_context(what)?;
+        let (m, grid_density) = if args.turned_views == 1 {
+            let features = predictor.prepare(&ex.image).with_context(what)?;
+            evaluator.evaluate_with_density(&density, &features, &annotations).map_err(|e| anyhow!("{e}"))
+        } else {
+            let views = TurnedViewsDensity::prepare(&predictor, &ex.image, &view_angles, evaluator.grid())
+                .with_context(what)?;
+            evaluator.evaluate_with_density(&views_density, &views, &annotations).map_err(|e| anyhow!("{e}"))
+        }
+        .with_context(what)?;
         builder.add(&ex.class, m);
         if let Some((dir, n)) = &args.plots {
             if i < *n {
@@ -305,6 +327,7 @@ pub fn evaluate(args: &EvalRequest) -> Result<Evaluation> {
     }
     let report = builder.finish()?;
     let seconds = start.elapsed().as_secs_f64();
+    let turned_views_deg = (args.turned_views > 1).then_some(view_angles);
     let out = EvalOutput {
         report: &report,
         grid_level: args.grid_level,
@@ -313,6 +336,7 @@ pub fn evaluate(args: &EvalRequest) -> Result<Evaluation> {
         split: args.split.clone(),
         likelihood: options.likelihood,
         refine: args.refine,
+        turned_views_deg: turned_views_deg.clone(),
         images: builder.len(),
         seconds,
     };
@@ -320,7 +344,7 @@ pub fn evaluate(args: &EvalRequest) -> Result<Evaluation> {
     let mut bytes = serde_json::to_vec_pretty(&json)?;
     bytes.push(b'\n');
     hyperpose_io::write_atomic(&args.out, &bytes)?;
-    Ok(Evaluation { images: builder.len(), grid_size: evaluator.grid().len(), seconds, json, report })
+    Ok(Evaluation { images: builder.len(), grid_size: evaluator.grid().len(), seconds, json, report, turned_views_deg })
 }
 
 /// Images of `shapes` shapes in a TFDS split, from `dataset_info.json` (SYMSOL has the same
@@ -345,18 +369,48 @@ pub(crate) mod tests {
         dir
     }
 
+    /// An untrained but complete run folder `dir/name` of `cfg` with a small model at 32×32.
+    fn tiny_run_of(dir: &Path, name: &str, cfg: TrainConfig) -> PathBuf {
+        let model = ModelConfig { head: HeadConfig::Hyper { hidden: 16 }, ..ModelConfig::default() };
+        let run = dir.join(name);
+        std::fs::create_dir_all(&run).unwrap();
+        Trainer::new(TrainConfig { image_size: 32, model, ..cfg }).unwrap().checkpoint(&run).unwrap();
+        run
+    }
+
     /// An untrained but complete run folder (small model, 32×32 images).
     pub(crate) fn tiny_run(dir: &Path) -> PathBuf {
-        let cfg = TrainConfig {
-            image_size: 32,
-            shapes: vec!["cube".into(), "cone".into()],
-            model: ModelConfig { head: HeadConfig::Hyper { hidden: 16 }, ..ModelConfig::default() },
-            ..TrainConfig::default()
-        };
-        let run = dir.join("run");
-        std::fs::create_dir_all(&run).unwrap();
-        Trainer::new(cfg).unwrap().checkpoint(&run).unwrap();
-        run
+        let shapes = vec!["cube".into(), "cone".into()];
+        tiny_run_of(dir, "run", TrainConfig { shapes, ..TrainConfig::default() })
+    }
+
+    #[test]
+    fn turned_views_average_within_the_runs_turns() {
+        let dir = scratch("eval-turned");
+        // A run trained without turns refuses them, naming why.
+        let plain_run = tiny_run(&dir);
+        let e = evaluate(&EvalRequest { turned_views: 4, ..args(plain_run, dir.join("no.json")) }).unwrap_err();
+        assert!(format!("{e:#}").contains("without in-plane turns"), "{e:#}");
+        assert!(!dir.join("no.json").exists());
+        // One trained with turns of up to ±60° takes views at ±30°.
+        let run = tiny_turned_run(&dir);
+        let (one, two) = (dir.join("one.json"), dir.join("two.json"));
+        evaluate(&args(run.clone(), one.clone())).unwrap();
+        evaluate(&EvalRequest { turned_views: 2, ..args(run, two.clone()) }).unwrap();
+        let read = |p: &Path| -> serde_json::Value { serde_json::from_slice(&std::fs::read(p).unwrap()).unwrap() };
+        let (v1, v2) = (read(&one), read(&two));
+        assert!(v1.get("turned_views_deg").is_none(), "{v1}");
+        assert_eq!(v2["turned_views_deg"], serde_json::json!([-30.0, 30.0]));
+        let ll = |v: &serde_json::Value| v["mean"]["log_likelihood"].as_f64().unwrap();
+        assert!(ll(&v2).is_finite() && (ll(&v1) - ll(&v2)).abs() > 1e-6, "{} {}", ll(&v1), ll(&v2));
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    /// [`tiny_run`] of a run trained with in-plane turns of up to ±60° (`turned-run`).
+    pub(crate) fn tiny_turned_run(dir: &Path) -> PathBuf {
+        let turns = hyperpose_data::augment::InPlaneRotation::Uniform { max_deg: 60.0 };
+        let cfg = TrainConfig { shapes: vec!["cube".into()], in_plane_rotation: turns, ..TrainConfig::default() };
+        tiny_run_of(dir, "turned-run", cfg)
     }
 
     fn args(checkpoint: PathBuf, out: PathBuf) -> EvalRequest {

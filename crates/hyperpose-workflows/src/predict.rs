@@ -77,6 +77,9 @@ pub struct PredictRequest {
     /// Go coarse to fine down to this level (5 to 7) for the modes and samples instead of
     /// scoring the whole grid of `grid_level` ([`hyperpose_metrics::coarse_to_fine`]).
     pub fast_level: Option<u32>,
+    /// Average the density over this many views turned about the camera axis
+    /// ([`hyperpose_model::turned_views`]); 1: the image alone.
+    pub turned_views: usize,
 }
 
 impl PredictRequest {
@@ -96,6 +99,7 @@ impl PredictRequest {
             samples_out: None,
             seed: 0,
             fast_level: None,
+            turned_views: 1,
         }
     }
 }
@@ -157,6 +161,9 @@ pub struct ImagePrediction {
     /// its own).
     #[serde(skip_serializing_if = "Option::is_none")]
     pub evaluations: Option<usize>,
+    /// The turns, in degrees, of the views whose densities were averaged (`--turned-views`).
+    #[serde(skip_serializing_if = "Option::is_none")]
+    pub turned_views_deg: Option<Vec<f64>>,
 }
 
 /// `r` as a unit quaternion (w, x, y, z) with w ≥ 0.
@@ -201,6 +208,7 @@ impl ImagePrediction {
             num_modes_capped,
             samples_wxyz: None,
             evaluations,
+            turned_views_deg: None,
         }
     }
 }
@@ -250,6 +258,9 @@ pub fn predict(req: &PredictRequest, mut each: impl FnMut(&ImagePrediction) -> R
                     "--density-out and --plot need the full grid (--grid-level); --fast-level scores only part of it"
                 );
             }
+            if req.turned_views != 1 {
+                bail!("--turned-views needs the full grid (--grid-level); --fast-level scores one view coarse to fine");
+            }
             Some(hyperpose_metrics::CoarseToFine { level, ..hyperpose_metrics::CoarseToFine::default() })
         }
     };
@@ -262,6 +273,8 @@ pub fn predict(req: &PredictRequest, mut each: impl FnMut(&ImagePrediction) -> R
         }
     }
     let predictor = load_predictor(&req.checkpoint, &req.device)?;
+    let angles = hyperpose_model::turned_views::view_angles(predictor.config(), req.turned_views)
+        .with_context(|| format!("--turned-views {} with the run in {}", req.turned_views, req.checkpoint.display()))?;
     let grid = HopfGrid::new(req.grid_level)?;
     for (path, image) in req.images.iter().zip(&images) {
         let what = || format!("image {}", path.display());
@@ -275,7 +288,12 @@ pub fn predict(req: &PredictRequest, mut each: impl FnMut(&ImagePrediction) -> R
                 (ImagePrediction::from_sparse(path, &p), p.density.sample(req.samples, &mut rng))
             }
             None => {
-                let p = predictor.predict(image, &grid, &req.options).with_context(what)?;
+                let p = if req.turned_views == 1 {
+                    predictor.predict(image, &grid, &req.options)
+                } else {
+                    hyperpose_model::turned_views::predict(&predictor, image, &grid, &angles, &req.options)
+                }
+                .with_context(what)?;
                 if let Some(out) = &req.density_out {
                     write_density(out, &p.density.log_densities_f32())?;
                 }
@@ -287,7 +305,9 @@ pub fn predict(req: &PredictRequest, mut each: impl FnMut(&ImagePrediction) -> R
                 } else {
                     Vec::new()
                 };
-                (ImagePrediction::new(path, req.grid_level, &p), samples)
+                let mut report = ImagePrediction::new(path, req.grid_level, &p);
+                report.turned_views_deg = (req.turned_views > 1).then(|| angles.clone());
+                (report, samples)
             }
         };
         if req.samples > 0 {
@@ -369,7 +389,7 @@ fn write_density(path: &Path, values: &[f32]) -> Result<()> {
 #[cfg(test)]
 mod tests {
     use super::*;
-    use crate::eval::tests::{scratch, tiny_run};
+    use crate::eval::tests::{scratch, tiny_run, tiny_turned_run};
 
     fn args(checkpoint: PathBuf, images: Vec<PathBuf>) -> PredictRequest {
         let options = PredictOptions { top_k: 3, ..PredictOptions::default() };
@@ -467,6 +487,38 @@ mod tests {
             let msg = format!("{:#}", run(req).unwrap_err());
             assert!(msg.contains(want), "{msg}");
         }
+        std::fs::remove_dir_all(&dir).unwrap();
+    }
+
+    #[test]
+    fn turned_views_average_the_density_of_a_run_trained_with_turns() {
+        let dir = scratch("predict-turned");
+        let png = dir.join("img.png");
+        image::RgbImage::from_fn(40, 40, |x, y| image::Rgb([(x * 6) as u8, (y * 6) as u8, 90])).save(&png).unwrap();
+        // The tiny run trained without turns: refused, saying why.
+        let plain = tiny_run(&dir);
+        let msg =
+            format!("{:#}", run(PredictRequest { turned_views: 3, ..args(plain, vec![png.clone()]) }).unwrap_err());
+        assert!(msg.contains("without in-plane turns"), "{msg}");
+        let run_dir = tiny_turned_run(&dir);
+        let one = run(args(run_dir.clone(), vec![png.clone()])).unwrap().remove(0);
+        let npy = dir.join("d.npy");
+        let three = run(PredictRequest {
+            turned_views: 3,
+            density_out: Some(npy.clone()),
+            ..args(run_dir.clone(), vec![png.clone()])
+        })
+        .unwrap()
+        .remove(0);
+        assert_eq!(one.turned_views_deg, None);
+        assert_eq!(three.turned_views_deg, Some(vec![-40.0, 0.0, 40.0]));
+        assert!((one.entropy - three.entropy).abs() > 1e-6, "{} {}", one.entropy, three.entropy);
+        assert!(npy.exists());
+        let msg = format!(
+            "{:#}",
+            run(PredictRequest { turned_views: 3, fast_level: Some(5), ..args(run_dir, vec![png]) }).unwrap_err()
+        );
+        assert!(msg.contains("--turned-views needs the full grid"), "{msg}");
         std::fs::remove_dir_all(&dir).unwrap();
     }
 

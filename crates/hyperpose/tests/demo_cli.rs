@@ -88,23 +88,23 @@ fn predict_plot_and_eval_plots_write_pictures() {
     image::RgbImage::from_pixel(40, 30, image::Rgb([255, 255, 255])).save(&input).unwrap();
     run(&["predict", "--checkpoint", &d("run"), &input, "--grid-level", "1", "--plot", &d("pred.svg")]);
     assert!(std::fs::read_to_string(d("pred.svg")).unwrap().contains("<svg"));
-    run(&[
-        "eval",
-        "--checkpoint",
-        &d("run"),
-        "--data",
-        &d("run/data"),
-        "--grid-level",
-        "1",
-        "--plots",
-        &d("evalplots"),
-        "3",
-        "--quiet",
-        "--out",
-        &d("eval.json"),
-    ]);
+    // `hyperpose eval` of the demo's run on its own data at level 1, with `more` arguments.
+    let eval = |more: &[&str]| {
+        let (checkpoint, data) = (d("run"), d("run/data"));
+        let mut args = vec!["eval", "--checkpoint", &checkpoint, "--data", &data, "--grid-level", "1"];
+        args.extend_from_slice(more);
+        run(&args)
+    };
+    eval(&["--plots", &d("evalplots"), "3", "--quiet", "--out", &d("eval.json")]);
     let drawn = std::fs::read_dir(d("evalplots")).unwrap().count();
     assert_eq!(drawn, 3);
+    // The demo's recipe trains with turns of up to ±60°, so two turned views sit at ±30°.
+    let out = eval(&["--turned-views", "2", "--out", &d("eval-turned.json")]);
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains("averaged over 2 views turned by -30, 30°"), "{text}");
+    let out =
+        run(&["predict", "--checkpoint", &d("run"), &input, "--grid-level", "1", "--turned-views", "2", "--json"]);
+    assert!(String::from_utf8_lossy(&out.stdout).contains("\"turned_views_deg\":[-30.0,30.0]"));
     // --plot with two images is refused before any work.
     let out = Command::new(env!("CARGO_BIN_EXE_hyperpose"))
         .args(["predict", "--checkpoint", &d("run"), &input, &input, "--plot", &d("x.png")])

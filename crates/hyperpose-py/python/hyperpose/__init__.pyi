@@ -108,10 +108,17 @@ class Model:
     def run_dir(self) -> str: ...
     @property
     def config(self) -> dict[str, Any]: ...
-    def predict(self, images: Images, level: int = ..., bbox: ArrayLike | None = ...) -> npt.NDArray[np.float32]:
+    def predict(
+        self, images: Images, level: int = ..., bbox: ArrayLike | None = ..., turned_views: int = ...
+    ) -> npt.NDArray[np.float32]:
         """Log densities over the grid of `level`: [N] for one image, [B, N] for a batch."""
     def log_density(
-        self, images: Images, rotations: ArrayLike, level: int = ..., bbox: ArrayLike | None = ...
+        self,
+        images: Images,
+        rotations: ArrayLike,
+        level: int = ...,
+        bbox: ArrayLike | None = ...,
+        turned_views: int = ...,
     ) -> npt.NDArray[np.float32]:
         """Log densities at `rotations` [M, 3, 3], normalised over the grid of `level`."""
     def modes(

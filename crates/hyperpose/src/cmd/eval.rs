@@ -35,8 +35,16 @@ pub fn run(a: Args) -> Result<()> {
     let e = evaluate(&request)?;
     if !request.quiet {
         print!("{}", e.report.markdown());
+        let views = match &e.turned_views_deg {
+            Some(a) => format!(
+                ", the density averaged over {} views turned by {}°",
+                a.len(),
+                a.iter().map(|d| d.to_string()).collect::<Vec<_>>().join(", ")
+            ),
+            None => String::new(),
+        };
         println!(
-            "\n{} images, grid level {} ({} rotations), log likelihood: {}; {:.1} s; wrote {}",
+            "\n{} images, grid level {} ({} rotations), log likelihood: {}{views}; {:.1} s; wrote {}",
             e.images,
             request.grid_level,
             e.grid_size,

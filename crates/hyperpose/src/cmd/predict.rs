@@ -66,6 +66,12 @@ pub struct Args {
     /// there can be missed (docs/sampling.md). Not with --density-out or --plot.
     #[arg(long, value_name = "LEVEL")]
     pub fast_level: Option<u32>,
+    /// Average the density over this many views of the image turned about the camera axis,
+    /// within the turns the run was trained with (4: ±15° and ±45° for `uniform:60`): evens out
+    /// the heights of a symmetric object's modes, each view costing 4-5 plain ones. Not with
+    /// --fast-level.
+    #[arg(long, value_name = "N", default_value_t = 1)]
+    pub turned_views: usize,
 }
 
 /// Predicts each image and prints its report (text, or one JSON object per line).
@@ -87,6 +93,7 @@ pub fn run(a: Args) -> Result<()> {
         samples_out: a.samples_out,
         seed: a.seed,
         fast_level: a.fast_level,
+        turned_views: a.turned_views,
     };
     predict(&request, |p| {
         if a.json {
