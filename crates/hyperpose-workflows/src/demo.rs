@@ -101,9 +101,13 @@ const TUNED_30_MIN_RUNS: [(u64, &str); 3] = [
 /// The host those runs were measured on.
 const TUNED_30_MIN_HOST: &str = "2 cores with AVX2";
 
-/// Today's recipe (the config as committed) in 30 minutes on the same host, seed 0, the test
-/// split (`hyperpose eval`'s JSON, experiment #137).
-const TODAY_30_MIN_RUN: &str = include_str!("../../../docs/results/symsol1-lite-30min-avx2-test-l4-s0-2026-12-25.json");
+/// Today's recipe (the config as committed) in 30 minutes on the same host, the test split (seed,
+/// `hyperpose eval`'s JSON of the run, experiments #137, #138 and #139).
+const TODAY_30_MIN_RUNS: [(u64, &str); 3] = [
+    (0, include_str!("../../../docs/results/symsol1-lite-30min-avx2-test-l4-s0-2026-12-25.json")),
+    (1, include_str!("../../../docs/results/symsol1-lite-30min-avx2-test-l4-s1-2026-12-25.json")),
+    (2, include_str!("../../../docs/results/symsol1-lite-30min-avx2-test-l4-s2-2026-12-25.json")),
+];
 
 /// The mean log likelihood of a `hyperpose eval` JSON, two decimals ("?" if it has none).
 fn mean_of(json: &str) -> String {
@@ -113,18 +117,18 @@ fn mean_of(json: &str) -> String {
         .map_or("?".into(), |m| format!("{m:.2}"))
 }
 
-/// What 30 minutes of the tuned recipe reach, from [`TUNED_30_MIN_RUNS`]: "4.90, 5.28 and 5.25 on
-/// seeds 0, 1 and 2 (2 cores with AVX2)".
-fn tuned_30_min() -> String {
-    let figures: Vec<String> = TUNED_30_MIN_RUNS.iter().map(|(_, json)| mean_of(json)).collect();
-    let seeds: Vec<String> = TUNED_30_MIN_RUNS.iter().map(|(seed, _)| seed.to_string()).collect();
-    format!(
-        "{} and {} on seeds {} and {} ({TUNED_30_MIN_HOST})",
-        figures[..figures.len() - 1].join(", "),
-        figures[figures.len() - 1],
-        seeds[..seeds.len() - 1].join(", "),
-        seeds[seeds.len() - 1]
-    )
+/// What a recipe's 30-minute runs reach, read from their JSON: "4.90, 5.28 and 5.25 on seeds 0, 1
+/// and 2".
+fn thirty_minute_figures(runs: &[(u64, &str)]) -> String {
+    let figures: Vec<String> = runs.iter().map(|(_, json)| mean_of(json)).collect();
+    let seeds: Vec<String> = runs.iter().map(|(seed, _)| seed.to_string()).collect();
+    let list = |items: &[String]| match items {
+        [] => String::new(),
+        [one] => one.clone(),
+        [rest @ .., last] => format!("{} and {last}", rest.join(", ")),
+    };
+    let noun = if runs.len() == 1 { "seed" } else { "seeds" };
+    format!("{} on {noun} {}", list(&figures), list(&seeds))
 }
 
 /// The demo's training configuration: the tuned recipe or `path`, for SYMSOL I rendered on
@@ -374,12 +378,12 @@ fn report_markdown(r: &ReportInputs) -> String {
             s,
             "\nThis is the tuned CPU recipe of the SYMSOL I-lite benchmark; 30 minutes of it on 4000 pre-rendered \
              images per shape (`hyperpose bench quality --heads hyper --config {TUNED_CONFIG_PATH} --minutes 30`) \
-             reach an average of {} on seed 0 ({TUNED_30_MIN_HOST}; the paper's full-scale figure is 5.78), and \
-             reached {} with the backbone at its former 5e-4 and the five shapes drawn equally often; scoring each \
+             reach an average of {} ({TUNED_30_MIN_HOST}; the paper's full-scale figure is 5.78), and reached {} \
+             with the backbone at its former 5e-4 and the five shapes drawn equally often; scoring each \
              image's density averaged over 8 turned views (`hyperpose eval --turned-views 8`, not the papers' \
              one-view protocol) adds about 0.45 more (docs/results.md).",
-            mean_of(TODAY_30_MIN_RUN),
-            tuned_30_min()
+            thirty_minute_figures(&TODAY_30_MIN_RUNS),
+            thirty_minute_figures(&TUNED_30_MIN_RUNS)
         );
     }
     let _ = writeln!(
@@ -424,10 +428,11 @@ mod tests {
     #[test]
     fn the_thirty_minute_line_comes_from_the_runs_files() {
         // docs/results.md quotes these three figures; the report reads them from the runs' JSON.
-        assert_eq!(tuned_30_min(), "4.90, 5.28 and 5.25 on seeds 0, 1 and 2 (2 cores with AVX2)");
-        assert_eq!(mean_of(TODAY_30_MIN_RUN), "5.74");
-        assert_eq!(mean_of("{}"), "?");
-        for (seed, json) in TUNED_30_MIN_RUNS.into_iter().chain([(0, TODAY_30_MIN_RUN)]) {
+        assert_eq!(thirty_minute_figures(&TUNED_30_MIN_RUNS), "4.90, 5.28 and 5.25 on seeds 0, 1 and 2");
+        assert_eq!(thirty_minute_figures(&TODAY_30_MIN_RUNS), "5.74, 5.47 and 5.97 on seeds 0, 1 and 2");
+        assert_eq!(thirty_minute_figures(&TODAY_30_MIN_RUNS[..1]), "5.74 on seed 0");
+        assert_eq!(thirty_minute_figures(&[(3, "{}")]), "? on seed 3");
+        for (seed, json) in TUNED_30_MIN_RUNS.into_iter().chain(TODAY_30_MIN_RUNS) {
             let v: serde_json::Value = serde_json::from_str(json).unwrap();
             assert_eq!((v["split"].as_str(), v["grid_level"].as_u64()), (Some("test"), Some(4)), "seed {seed}");
         }
